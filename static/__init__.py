@@ -1,0 +1,1 @@
+"""The operator dashboard: plain HTML, CSS and JS files, served by topside.server."""

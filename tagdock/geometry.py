@@ -1,0 +1,130 @@
+"""SE(3) helpers: 4x4 homogeneous transforms, quaternion order, rigid alignment.
+
+Conventions, stated once:
+
+- A transform ``a_T_b`` is a 4x4 float64 matrix that maps coordinates in frame
+  ``b`` to frame ``a``: ``p_a = a_T_b @ [p_b, 1]``.
+- Quaternions are ``[x, y, z, w]`` (scipy's and TUM's order) everywhere in
+  tagdock; the name of every quaternion variable ends in ``_xyzw``.
+- OpenCV's ``rvec, tvec`` from ``solvePnP`` are ``camera_T_object``.
+- GTSAM's Pose3 tangent order is (rx, ry, rz, tx, ty, tz).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from tagdock.errors import GeometryError
+
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """A 4x4 transform from a 3x3 rotation matrix and a 3-vector."""
+    rotation = np.asarray(rotation, dtype=float)
+    translation = np.asarray(translation, dtype=float).reshape(3)
+    if rotation.shape != (3, 3):
+        raise GeometryError(f"rotation must be 3x3, got {rotation.shape}")
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    T[:3, 3] = translation
+    return T
+
+
+def invert(a_T_b: np.ndarray) -> np.ndarray:
+    """``b_T_a`` from ``a_T_b`` (rigid inverse, no general matrix inverse)."""
+    R = a_T_b[:3, :3]
+    t = a_T_b[:3, 3]
+    return make_transform(R.T, -R.T @ t)
+
+
+def transform_points(a_T_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in frame b expressed in frame a."""
+    points_b = np.asarray(points_b, dtype=float).reshape(-1, 3)
+    return points_b @ a_T_b[:3, :3].T + a_T_b[:3, 3]
+
+
+def quaternion_xyzw_to_matrix(quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a quaternion ``[x, y, z, w]``; rejects a zero norm."""
+    q = np.asarray(quaternion_xyzw, dtype=float).reshape(-1)
+    if q.shape != (4,) or not np.all(np.isfinite(q)):
+        raise GeometryError(f"quaternion_xyzw must be 4 finite numbers, got {q.tolist()}")
+    norm = float(np.linalg.norm(q))
+    if norm < 1e-9:
+        raise GeometryError("quaternion_xyzw has zero norm")
+    return Rotation.from_quat(q / norm).as_matrix()
+
+
+def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
+    """Quaternion ``[x, y, z, w]`` with ``w >= 0`` of a rotation matrix."""
+    q = Rotation.from_matrix(np.asarray(rotation, dtype=float)).as_quat()
+    return -q if q[3] < 0 else q
+
+
+def pose_to_transform(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:
+    """``a_T_b`` from b's position in a and its orientation ``[x, y, z, w]``."""
+    return make_transform(quaternion_xyzw_to_matrix(quaternion_xyzw), position)
+
+
+def transform_to_pose(a_T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, quaternion_xyzw) of ``a_T_b``."""
+    return a_T_b[:3, 3].copy(), matrix_to_quaternion_xyzw(a_T_b[:3, :3])
+
+
+def rvec_tvec_to_transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """OpenCV's ``(rvec, tvec)`` as ``camera_T_object``."""
+    R = Rotation.from_rotvec(np.asarray(rvec, dtype=float).reshape(3)).as_matrix()
+    return make_transform(R, np.asarray(tvec, dtype=float).reshape(3))
+
+
+def transform_to_rvec_tvec(camera_T_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's ``(rvec, tvec)``, each shape (3, 1), of ``camera_T_object``."""
+    rvec = Rotation.from_matrix(camera_T_object[:3, :3]).as_rotvec().reshape(3, 1)
+    return rvec, camera_T_object[:3, 3].reshape(3, 1).copy()
+
+
+def rotation_angle(rotation: np.ndarray) -> float:
+    """Angle in radians of a rotation matrix, in [0, pi]."""
+    cos = (np.trace(rotation) - 1.0) / 2.0
+    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def rotation_error(a_R: np.ndarray, b_R: np.ndarray) -> float:
+    """Angle in radians between two rotations (or the rotation parts of transforms)."""
+    return rotation_angle(np.asarray(a_R)[:3, :3].T @ np.asarray(b_R)[:3, :3])
+
+
+def align_rigid(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """The rigid ``target_T_source`` (no scale) minimizing ``|T @ source - target|``.
+
+    Kabsch/Umeyama on (N, 3) point sets, N >= 3 not collinear.
+    """
+    source = np.asarray(source, dtype=float).reshape(-1, 3)
+    target = np.asarray(target, dtype=float).reshape(-1, 3)
+    if source.shape != target.shape:
+        raise GeometryError(f"point sets differ in shape: {source.shape} vs {target.shape}")
+    if len(source) < 3:
+        raise GeometryError(f"rigid alignment needs at least 3 points, got {len(source)}")
+    mu_s = source.mean(axis=0)
+    mu_t = target.mean(axis=0)
+    H = (source - mu_s).T @ (target - mu_t)
+    U, S, Vt = np.linalg.svd(H)
+    if S[1] < 1e-12 * max(S[0], 1e-300):
+        raise GeometryError("rigid alignment of collinear points is not unique")
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return make_transform(R, mu_t - R @ mu_s)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Transform of a tangent vector (rx, ry, rz, tx, ty, tz), GTSAM's Pose3 retract
+    to first order: rotation by ``exp(r)`` and translation ``t``."""
+    xi = np.asarray(xi, dtype=float).reshape(6)
+    return make_transform(Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:])
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """The cross-product matrix of a 3-vector."""
+    x, y, z = np.asarray(v, dtype=float).reshape(3)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
