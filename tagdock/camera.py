@@ -292,8 +292,9 @@ def parse_ros_camera_info(data: dict[str, Any], source: str) -> CameraModel:
         raise CameraError(f"{source}: field 'distortion_model' {model_name!r} is not supported")
     if model == "pinhole" and len(dist) > 8:
         dist = dist[:8]
-    return CameraModel(width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                       tuple(dist) or (0.0,) * 5, model)
+    return CameraModel(
+        width, height, K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(dist) or (0.0,) * 5, model
+    )
 
 
 def parse_kalibr_camchain(data: dict[str, Any], source: str, camera: str = "cam0") -> CameraModel:

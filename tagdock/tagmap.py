@@ -163,7 +163,9 @@ def parse_map(data: Any, source: str = "map") -> TagMap:
     if not isinstance(data, dict):
         raise MapError(f"{source}: a map file must be a JSON object")
     if data.get("format") != MAP_FORMAT:
-        raise MapError(f"{source}: field 'format' must be {MAP_FORMAT!r}, got {data.get('format')!r}")
+        raise MapError(
+            f"{source}: field 'format' must be {MAP_FORMAT!r}, got {data.get('format')!r}"
+        )
     version = data.get("version")
     if version != MAP_VERSION or isinstance(version, bool):
         raise MapError(f"{source}: field 'version' must be {MAP_VERSION}, got {version!r}")

@@ -1,0 +1,252 @@
+"""Wire payloads: one set of pydantic models for Zenoh, REST and recordings.
+
+Shapes follow CONTRACT.md ("Zenoh key expressions", "REST"). Fields beyond the
+contract are optional additions. :func:`decode` is the one way to read a
+payload: garbage raises :class:`MessageError` with a one-line reason.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any, Literal, TypeVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from tagdock.detect import TagDetection
+from tagdock.errors import MessageError
+from tagdock.geometry import pose_to_transform, transform_to_pose
+
+Vector3 = list[float]
+Quaternion = list[float]
+
+# Dropout reasons (CONTRACT.md / ARCHITECTURE.md): every frame without a fix has one.
+DROPOUT_REASONS = ("no_tags", "too_few_tags", "ambiguous", "outlier", "no_map")
+
+
+class Message(BaseModel):
+    """Base: extra fields are kept (the contract only ever adds fields); numbers
+    must be finite."""
+
+    model_config = ConfigDict(extra="allow", allow_inf_nan=False)
+
+
+class TransformMsg(Message):
+    """A pose ``a_T_b``: b's position in a and its orientation ``[x, y, z, w]``."""
+
+    position: Vector3 = Field(min_length=3, max_length=3)
+    quaternion_xyzw: Quaternion = Field(min_length=4, max_length=4)
+
+    @field_validator("quaternion_xyzw")
+    @classmethod
+    def _unit(cls, q: list[float]) -> list[float]:
+        norm = math.sqrt(sum(v * v for v in q))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"quaternion_xyzw must have unit norm, got {norm:.6g}")
+        return q
+
+    @classmethod
+    def from_matrix(cls, a_T_b: np.ndarray) -> TransformMsg:
+        p, q = transform_to_pose(a_T_b)
+        return cls(position=[float(v) for v in p], quaternion_xyzw=[float(v) for v in q])
+
+    def matrix(self) -> np.ndarray:
+        return pose_to_transform(np.array(self.position), np.array(self.quaternion_xyzw))
+
+
+class TagObservation(Message):
+    """One tag in one frame (an element of ``detections.tags``)."""
+
+    id: int = Field(ge=0)
+    corners: list[list[float]] = Field(min_length=4, max_length=4)
+    size: float = Field(gt=0)
+    range: float = Field(ge=0)
+    camera_T_tag: TransformMsg
+    reprojection_error: float = Field(ge=0)
+    off_axis_deg: float
+    camera_T_tag_alt: TransformMsg | None = None
+    reprojection_error_alt: float | None = None
+    side_px: float | None = None
+
+    @field_validator("corners")
+    @classmethod
+    def _pairs(cls, corners: list[list[float]]) -> list[list[float]]:
+        if any(len(c) != 2 for c in corners):
+            raise ValueError("corners must be 4 [u, v] pairs")
+        return corners
+
+    @classmethod
+    def from_detection(cls, d: TagDetection) -> TagObservation:
+        return cls(
+            id=d.id,
+            corners=[[float(u), float(v)] for u, v in d.corners],
+            size=d.size,
+            range=d.range,
+            camera_T_tag=TransformMsg.from_matrix(d.camera_T_tag),
+            reprojection_error=d.reprojection_error,
+            off_axis_deg=d.off_axis_deg,
+            camera_T_tag_alt=TransformMsg.from_matrix(d.camera_T_tag_alt),
+            reprojection_error_alt=d.reprojection_error_alt,
+            side_px=d.side_px,
+        )
+
+    def to_detection(self) -> TagDetection:
+        """The core value back; a missing twin falls back to the chosen pose."""
+        chosen = self.camera_T_tag.matrix()
+        alt = self.camera_T_tag_alt.matrix() if self.camera_T_tag_alt else chosen
+        corners = np.array(self.corners, dtype=float)
+        side = self.side_px
+        if side is None:
+            side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        return TagDetection(
+            id=self.id,
+            corners=corners,
+            size=self.size,
+            camera_T_tag=chosen,
+            camera_T_tag_alt=alt,
+            reprojection_error=self.reprojection_error,
+            reprojection_error_alt=(
+                self.reprojection_error
+                if self.reprojection_error_alt is None
+                else self.reprojection_error_alt
+            ),
+            side_px=side,
+        )
+
+
+class DetectionsMsg(Message):
+    """``tagdock/VEHICLE/detections``: one frame's detections (also a `detect` line)."""
+
+    stamp: float
+    frame: int = Field(ge=0)
+    tags: list[TagObservation]
+
+    @classmethod
+    def from_detections(cls, stamp: float, frame: int, tags: list[TagDetection]) -> DetectionsMsg:
+        return cls(stamp=stamp, frame=frame, tags=[TagObservation.from_detection(t) for t in tags])
+
+    def to_detections(self) -> list[TagDetection]:
+        return [t.to_detection() for t in self.tags]
+
+
+class PoseMsg(Message):
+    """``tagdock/VEHICLE/pose``: one per frame, a fix or a dropout with its reason.
+
+    ``propagated`` (an addition): a dropout whose pose the agent carried through
+    the gap with autopilot attitude and depth; position/orientation are then set.
+    ``covariance`` is 6x6 in (rx, ry, rz, tx, ty, tz) order.
+    """
+
+    stamp: float
+    frame: int = Field(ge=0)
+    status: Literal["fix", "dropout"]
+    method: Literal["pnp", "trilateration"] = "pnp"
+    position: Vector3 | None = Field(default=None, min_length=3, max_length=3)
+    quaternion_xyzw: Quaternion | None = Field(default=None, min_length=4, max_length=4)
+    covariance: list[list[float]] | None = None
+    tags_used: list[int] = Field(default_factory=list)
+    reason: str | None = None
+    tags_rejected: dict[str, str] = Field(default_factory=dict)
+    propagated: bool = False
+    reprojection_rms: float | None = None
+    vehicle: str | None = None
+
+    @field_validator("covariance")
+    @classmethod
+    def _six_by_six(cls, cov: list[list[float]] | None) -> list[list[float]] | None:
+        if cov is not None and (len(cov) != 6 or any(len(r) != 6 for r in cov)):
+            raise ValueError("covariance must be 6 rows of 6 numbers")
+        return cov
+
+    def map_T_camera(self) -> np.ndarray | None:
+        if self.position is None or self.quaternion_xyzw is None:
+            return None
+        return pose_to_transform(np.array(self.position), np.array(self.quaternion_xyzw))
+
+
+class LinkState(Message):
+    """State of one of the agent's links (camera, MAVLink, Zenoh)."""
+
+    state: str  # "ok", "connecting", "reopening", "down", "off"
+    detail: str | None = None
+
+
+class StatusMsg(Message):
+    """``tagdock/VEHICLE/status``, about 1 Hz."""
+
+    stamp: float
+    vehicle: str = "rov"
+    fps: float = Field(ge=0)
+    latency_ms: float = Field(ge=0)
+    map_version: int | None = None
+    camera: LinkState
+    mavlink: LinkState
+    counters: dict[str, int] = Field(default_factory=dict)
+    latency_stages_ms: dict[str, float] = Field(default_factory=dict)
+    cpu_percent: float | None = None
+    rss_mb: float | None = None
+    map_tags: int | None = None
+    map_error: str | None = None
+    method: str | None = None
+    uptime_s: float | None = None
+
+
+# --- REST-only shapes -------------------------------------------------------
+
+
+class MapVersionInfo(Message):
+    version: int = Field(ge=1)
+    created: str
+    source: str
+    tags: int = Field(ge=0)
+
+
+class RemapRequest(Message):
+    publish: bool = True
+
+
+class RemapJobInfo(Message):
+    job: str
+    state: Literal["queued", "running", "done", "failed"]
+    progress: float = Field(ge=0, le=1)
+    map_version: int | None = None
+    report: dict[str, Any] | None = None
+    error: str | None = None
+
+
+class DropoutInterval(Message):
+    start: float
+    end: float
+    frames: int = Field(ge=1)
+    reason: str
+    vehicle: str | None = None
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def decode(model: type[M], payload: bytes | str, what: str | None = None) -> M:
+    """Parse a JSON payload into ``model``; MessageError with one line otherwise."""
+    name = what or model.__name__
+    try:
+        data = json.loads(payload, parse_constant=_reject_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
+        raise MessageError(f"{name}: not a JSON object ({exc})") from None
+    if not isinstance(data, dict):
+        raise MessageError(f"{name}: not a JSON object")
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(p) for p in err["loc"]) or "payload"
+        raise MessageError(f"{name}: field '{where}': {err['msg']}") from None
+
+
+def encode(message: BaseModel) -> bytes:
+    """UTF-8 JSON bytes of a message."""
+    return message.model_dump_json().encode()
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"non-finite number {name}")
