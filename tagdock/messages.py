@@ -190,6 +190,7 @@ class StatusMsg(Message):
     map_error: str | None = None
     method: str | None = None
     uptime_s: float | None = None
+    camera_model: dict[str, Any] | None = None  # the camera.json object, for remapping
 
 
 # --- REST-only shapes -------------------------------------------------------
