@@ -89,7 +89,7 @@ class CameraModel:
             out = (uv - [self.cx, self.cy]) / [self.fx, self.fy]
         else:
             criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-10)
-            out = cv2.undistortPointsIter(uv, self.K, self.dist, None, None, criteria)
+            out = cv2.undistortPoints(uv, self.K, self.dist, None, None, None, criteria)
         return out.reshape(-1, 2)
 
     def scaled(self, factor: float) -> CameraModel:

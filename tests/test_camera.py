@@ -1,0 +1,132 @@
+"""Camera models: camera.json, calibration imports, projection round trips."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tagdock.camera import CameraModel, load_camera, parse_camera, save_camera
+from tagdock.errors import CameraError
+
+GOOD = {
+    "model": "pinhole",
+    "width": 1280,
+    "height": 720,
+    "fx": 900.0,
+    "fy": 900.0,
+    "cx": 640.0,
+    "cy": 360.0,
+    "distortion": [-0.05, 0.01, 0.001, -0.0005, 0.0],
+}
+
+
+def test_round_trip_keeps_extra_fields(tmp_path):
+    cam = parse_camera({**GOOD, "serial": "cam-7"})
+    save_camera(cam, tmp_path / "camera.json")
+    back = load_camera(tmp_path / "camera.json")
+    assert back == cam
+    assert json.loads((tmp_path / "camera.json").read_text())["serial"] == "cam-7"
+
+
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"fx": -1.0}, "fx"),
+        ({"fy": float("nan")}, "fy"),
+        ({"width": 0}, "width"),
+        ({"height": 1.5}, "height"),
+        ({"distortion": [0.0, 0.0, 0.0]}, "distortion"),
+        ({"distortion": [0.0, "x", 0.0, 0.0]}, "distortion"),
+        ({"model": "orthographic"}, "model"),
+        ({"cx": None}, "cx"),
+    ],
+)
+def test_bad_fields_are_named(change, field):
+    with pytest.raises(CameraError, match=f"cam.json: .*'{field}'"):
+        parse_camera({**GOOD, **change}, "cam.json")
+
+
+def test_missing_field_is_named():
+    data = dict(GOOD)
+    del data["cy"]
+    with pytest.raises(CameraError, match="missing field 'cy'"):
+        parse_camera(data, "cam.json")
+
+
+@pytest.mark.parametrize("model", ["pinhole", "fisheye"])
+def test_project_then_undistort_round_trip(model):
+    dist = GOOD["distortion"] if model == "pinhole" else [0.05, -0.01, 0.002, 0.0]
+    cam = parse_camera({**GOOD, "model": model, "distortion": dist})
+    rng = np.random.default_rng(0)
+    pts = np.column_stack(
+        [rng.uniform(-0.6, 0.6, 200), rng.uniform(-0.35, 0.35, 200), np.ones(200)]
+    )
+    pixels = cam.project(pts * 2.0)
+    np.testing.assert_allclose(cam.undistort_pixels(pixels), pts[:, :2], atol=1e-7)
+
+
+def test_pinhole_projection_matches_formula():
+    cam = CameraModel(640, 480, 500.0, 510.0, 320.0, 240.0)
+    assert cam.project([[0.1, -0.2, 2.0]]) == pytest.approx(np.array([[345.0, 189.0]]))
+
+
+def test_opencv_filestorage_import(tmp_path):
+    import cv2
+
+    path = tmp_path / "calib.yaml"
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", 1920)
+    fs.write("image_height", 1080)
+    fs.write("camera_matrix", np.array([[1400.0, 0, 960], [0, 1401.0, 540], [0, 0, 1]]))
+    fs.write("distortion_coefficients", np.array([[-0.1, 0.02, 0.0, 0.0, 0.0]]))
+    fs.release()
+    cam = load_camera(path)
+    assert (cam.width, cam.height, cam.fx, cam.fy, cam.cx) == (1920, 1080, 1400.0, 1401.0, 960.0)
+    assert cam.distortion == (-0.1, 0.02, 0.0, 0.0, 0.0)
+
+
+def test_ros_camera_info_import(tmp_path):
+    path = tmp_path / "ost.yaml"
+    path.write_text(
+        "image_width: 640\nimage_height: 480\ncamera_name: narrow_stereo\n"
+        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0.0, 319.5, 0.0, 501.0, 239.5, 0, 0, 1]\n"
+        "distortion_model: plumb_bob\n"
+        "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.1, -0.2, 0.001, 0.002, 0.0]\n"
+    )
+    cam = load_camera(path)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (500.0, 501.0, 319.5, 239.5)
+    assert cam.model == "pinhole" and cam.distortion[0] == 0.1
+
+
+@pytest.mark.parametrize(
+    ("dist_model", "model", "n"), [("radtan", "pinhole", 4), ("equidistant", "fisheye", 4)]
+)
+def test_kalibr_camchain_import(tmp_path, dist_model, model, n):
+    path = tmp_path / "camchain.yaml"
+    path.write_text(
+        "cam0:\n  camera_model: pinhole\n  intrinsics: [461.6, 460.3, 366.2, 249.0]\n"
+        f"  distortion_model: {dist_model}\n  distortion_coeffs: [-0.27, 0.06, 0.0001, 0.00002]\n"
+        "  resolution: [752, 480]\n  rostopic: /cam0/image_raw\n"
+    )
+    cam = load_camera(path)
+    assert cam.model == model and len(cam.distortion) == n and cam.width == 752
+
+
+def test_unreadable_files_raise_one_line(tmp_path):
+    bad = tmp_path / "camera.json"
+    bad.write_text("{not json")
+    with pytest.raises(CameraError, match="not valid JSON"):
+        load_camera(bad)
+    with pytest.raises(CameraError, match="no such file"):
+        load_camera(tmp_path / "missing.json")
+    other = tmp_path / "x.yaml"
+    other.write_text("just: text\n")
+    with pytest.raises(CameraError, match="not a camera.json"):
+        load_camera(other)
+
+
+def test_scaled_keeps_pixel_centre_convention():
+    cam = CameraModel(1280, 720, 900.0, 900.0, 639.5, 359.5)
+    half = cam.scaled(0.5)
+    assert (half.width, half.height) == (640, 360)
+    assert (half.cx, half.cy) == (319.5, 179.5)

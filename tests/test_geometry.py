@@ -1,0 +1,86 @@
+"""Round trips and identities of tagdock.geometry (property tests)."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from tagdock.errors import GeometryError
+from tagdock.geometry import (
+    align_rigid,
+    invert,
+    make_transform,
+    matrix_to_quaternion_xyzw,
+    pose_to_transform,
+    quaternion_xyzw_to_matrix,
+    rotation_error,
+    rvec_tvec_to_transform,
+    transform_points,
+    transform_to_pose,
+    transform_to_rvec_tvec,
+)
+
+finite = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
+vec3 = st.tuples(finite, finite, finite).map(np.array)
+quat = st.tuples(finite, finite, finite, finite).filter(lambda q: np.linalg.norm(q) > 1e-2)
+
+
+@st.composite
+def transforms(draw):
+    q = np.array(draw(quat))
+    return make_transform(Rotation.from_quat(q / np.linalg.norm(q)).as_matrix(), draw(vec3))
+
+
+@given(transforms())
+def test_inverse_composes_to_identity(T):
+    np.testing.assert_allclose(T @ invert(T), np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(invert(invert(T)), T, atol=1e-9)
+
+
+@given(transforms())
+def test_pose_round_trip(T):
+    p, q = transform_to_pose(T)
+    assert q[3] >= 0
+    np.testing.assert_allclose(pose_to_transform(p, q), T, atol=1e-9)
+
+
+@given(transforms())
+def test_rvec_tvec_round_trip(T):
+    rvec, tvec = transform_to_rvec_tvec(T)
+    np.testing.assert_allclose(rvec_tvec_to_transform(rvec, tvec), T, atol=1e-9)
+
+
+def test_quaternion_order_is_xyzw():
+    # 90 degrees about z: x = [0, 0, sin45, cos45] in [x, y, z, w]
+    R = quaternion_xyzw_to_matrix([0, 0, np.sqrt(0.5), np.sqrt(0.5)])
+    np.testing.assert_allclose(R @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    np.testing.assert_allclose(matrix_to_quaternion_xyzw(R), [0, 0, np.sqrt(0.5), np.sqrt(0.5)])
+
+
+def test_degenerate_quaternion_raises():
+    with pytest.raises(GeometryError):
+        quaternion_xyzw_to_matrix([0, 0, 0, 0])
+    with pytest.raises(GeometryError):
+        quaternion_xyzw_to_matrix([0, 0, float("nan"), 1])
+
+
+@settings(max_examples=50)
+@given(transforms(), st.integers(0, 2**31 - 1))
+def test_align_rigid_recovers_transform(T, seed):
+    points = np.random.default_rng(seed).normal(size=(10, 3))
+    moved = transform_points(T, points)
+    np.testing.assert_allclose(align_rigid(points, moved), T, atol=1e-7)
+
+
+def test_align_rigid_rejects_degenerate_sets():
+    with pytest.raises(GeometryError):
+        align_rigid(np.zeros((2, 3)), np.zeros((2, 3)))
+    line = np.outer(np.arange(5.0), [1, 0, 0])
+    with pytest.raises(GeometryError):
+        align_rigid(line, line)
+
+
+def test_rotation_error_of_known_angle():
+    R = Rotation.from_rotvec([0, 0.3, 0]).as_matrix()
+    assert rotation_error(np.eye(3), R) == pytest.approx(0.3)
