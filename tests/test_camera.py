@@ -89,7 +89,8 @@ def test_ros_camera_info_import(tmp_path):
     path = tmp_path / "ost.yaml"
     path.write_text(
         "image_width: 640\nimage_height: 480\ncamera_name: narrow_stereo\n"
-        "camera_matrix:\n  rows: 3\n  cols: 3\n  data: [500.0, 0.0, 319.5, 0.0, 501.0, 239.5, 0, 0, 1]\n"
+        "camera_matrix:\n  rows: 3\n  cols: 3\n"
+        "  data: [500.0, 0.0, 319.5, 0.0, 501.0, 239.5, 0, 0, 1]\n"
         "distortion_model: plumb_bob\n"
         "distortion_coefficients:\n  rows: 1\n  cols: 5\n  data: [0.1, -0.2, 0.001, 0.002, 0.0]\n"
     )
@@ -121,7 +122,7 @@ def test_unreadable_files_raise_one_line(tmp_path):
         load_camera(tmp_path / "missing.json")
     other = tmp_path / "x.yaml"
     other.write_text("just: text\n")
-    with pytest.raises(CameraError, match="not a camera.json"):
+    with pytest.raises(CameraError, match=r"not a camera\.json"):
         load_camera(other)
 
 

@@ -45,7 +45,7 @@ def test_writer_refuses_a_non_empty_folder(tmp_path):
 @pytest.mark.parametrize(
     ("file", "content", "message"),
     [
-        ("camera.json", "{", "camera.json: not valid JSON"),
+        ("camera.json", "{", r"camera\.json: not valid JSON"),
         ("camera.json", json.dumps({"model": "pinhole"}), "camera.json: missing field"),
         ("tags.json", json.dumps({"family": "tag36h11", "size": -1}), "tags.json: field 'size'"),
         ("tags.json", json.dumps({"size": 0.1, "sizes": {"x": 1}}), "tags.json: field 'sizes'"),
@@ -75,7 +75,7 @@ def test_missing_folder_and_files(tmp_path):
         open_dataset(tmp_path / "nothing")
     path = _write(tmp_path / "ds")
     (path / "tags.json").unlink()
-    with pytest.raises(DatasetError, match="tags.json: required file is missing"):
+    with pytest.raises(DatasetError, match=r"tags\.json: required file is missing"):
         open_dataset(path)
 
 
@@ -84,7 +84,7 @@ def test_corrupt_image_is_named_when_read(tmp_path):
     (path / "images" / "000001.png").write_bytes(b"\x89PNG garbage")
     frames = open_dataset(path).iter_frames()
     next(frames)
-    with pytest.raises(DatasetError, match="000001.png: not a readable"):
+    with pytest.raises(DatasetError, match=r"000001\.png: not a readable"):
         next(frames)
 
 

@@ -1,5 +1,7 @@
 """Wire payloads: garbage is rejected with one line, detections round trip."""
 
+import contextlib
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -8,7 +10,7 @@ from hypothesis import strategies as st
 from tagdock.camera import CameraModel
 from tagdock.detect import tag_pose_ippe
 from tagdock.errors import MessageError
-from tagdock.geometry import invert, make_transform, transform_points
+from tagdock.geometry import make_transform, transform_points
 from tagdock.messages import DetectionsMsg, PoseMsg, StatusMsg, decode, encode
 from tagdock.tagmap import tag_object_points
 
@@ -64,10 +66,8 @@ def test_garbage_pose_payloads_raise_message_error(payload):
 @given(st.binary(max_size=200))
 def test_decode_never_raises_anything_else(payload):
     for model in (PoseMsg, DetectionsMsg, StatusMsg):
-        try:
+        with contextlib.suppress(MessageError):
             decode(model, payload)
-        except MessageError:
-            pass
 
 
 def test_extra_fields_survive():

@@ -19,6 +19,6 @@ def test_readme_opens_with_demo_and_test_commands():
 
 
 def test_ci_runs_exactly_the_readme_test_command():
-    test_line = [line for line in _commands()[1].splitlines() if "pytest" in line][0].strip()
+    test_line = next(line for line in _commands()[1].splitlines() if "pytest" in line).strip()
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert test_line in [line.strip() for line in ci]
