@@ -86,8 +86,10 @@ def transform_to_rvec_tvec(camera_T_object: np.ndarray) -> tuple[np.ndarray, np.
 
 def rotation_angle(rotation: np.ndarray) -> float:
     """Angle in radians of a rotation matrix, in [0, pi]."""
-    cos = (np.trace(rotation) - 1.0) / 2.0
-    return float(np.arccos(np.clip(cos, -1.0, 1.0)))
+    R = np.asarray(rotation, dtype=float)[:3, :3]
+    cos = (np.trace(R) - 1.0) / 2.0
+    sin = np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / 2.0
+    return float(np.arctan2(sin, cos))  # accurate near 0 and pi, unlike arccos alone
 
 
 def rotation_error(a_R: np.ndarray, b_R: np.ndarray) -> float:
