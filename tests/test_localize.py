@@ -1,0 +1,440 @@
+"""Tests of tagdock.localize: pure geometry with known poses, then rendered sim frames."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tagdock.camera import CameraModel
+from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.errors import LocalizationError
+from tagdock.geometry import invert, make_transform, rotation_error, transform_points
+from tagdock.localize import (
+    LocalizationResult,
+    Localizer,
+    LocalizerConfig,
+    Method,
+    Reason,
+    Status,
+    TagReason,
+)
+from tagdock.tagmap import Tag, TagMap
+
+PINHOLE = CameraModel(640, 480, 500.0, 500.0, 319.5, 239.5)
+DISTORTED = CameraModel(
+    640, 480, 480.0, 482.0, 322.0, 236.0, distortion=(-0.28, 0.09, 0.001, -0.0005, -0.012)
+)
+FISHEYE = CameraModel(640, 480, 300.0, 300.0, 320.0, 240.0, (0.05, -0.01, 0.002, 0.0), "fisheye")
+
+# Tag frames facing into a tank corner: walls x=0 and y=0, floor z=0 (tag z out of the face).
+WALL_X_R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])  # x->+y, y->+z, z->+x
+WALL_Y_R = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])  # x->-x, y->+z, z->+y
+FLOOR_R = np.eye(3)
+
+
+def corner_map(size: float = 0.15) -> TagMap:
+    """12 tags on two walls and the floor of a tank corner."""
+    tags = {}
+    places = [
+        (WALL_X_R, [0.0, 0.6, 0.5]),
+        (WALL_X_R, [0.0, 1.2, 0.5]),
+        (WALL_X_R, [0.0, 0.6, 1.0]),
+        (WALL_X_R, [0.0, 1.3, 1.1]),
+        (WALL_Y_R, [0.6, 0.0, 0.5]),
+        (WALL_Y_R, [1.2, 0.0, 0.5]),
+        (WALL_Y_R, [0.7, 0.0, 1.0]),
+        (WALL_Y_R, [1.3, 0.0, 1.1]),
+        (FLOOR_R, [0.6, 0.6, 0.0]),
+        (FLOOR_R, [1.2, 0.7, 0.0]),
+        (FLOOR_R, [0.7, 1.3, 0.0]),
+        (FLOOR_R, [1.4, 1.4, 0.0]),
+    ]
+    for tag_id, (R, t) in enumerate(places):
+        tags[tag_id] = Tag(tag_id, size, make_transform(R, t))
+    return TagMap(tags)
+
+
+def look_at(position, target) -> np.ndarray:
+    """map_T_camera of an OpenCV camera at ``position`` looking at ``target``, z up."""
+    position = np.asarray(position, dtype=float)
+    forward = np.asarray(target, dtype=float) - position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    return make_transform(np.stack([right, down, forward], axis=1), position)
+
+
+def detections(
+    camera: CameraModel,
+    tag_map: TagMap,
+    map_T_camera: np.ndarray,
+    sigma_px: float,
+    rng: np.random.Generator,
+    ids=None,
+    size_of=None,
+) -> list[TagDetection]:
+    """Project every visible map tag's corners, add noise, and measure like the detector."""
+    camera_T_map = invert(map_T_camera)
+    out = []
+    for tag_id in ids if ids is not None else tag_map.ids:
+        tag = tag_map[tag_id]
+        corners_cam = transform_points(camera_T_map, tag.corners_map())
+        normal_cam = camera_T_map[:3, :3] @ tag.map_T_tag[:3, 2]
+        if np.any(corners_cam[:, 2] < 0.05) or normal_cam @ corners_cam.mean(axis=0) > 0:
+            continue
+        px = camera.project(corners_cam)
+        if (
+            np.any(px < 0)
+            or np.any(px[:, 0] > camera.width - 1)
+            or np.any(px[:, 1] > camera.height - 1)
+        ):
+            continue
+        px = px + rng.normal(0.0, sigma_px, px.shape)
+        size = size_of(tag_id) if size_of else tag.size
+        best, alt, err, err_alt = tag_pose_ippe(px, size, camera)
+        side = float(np.mean(np.linalg.norm(px - np.roll(px, 1, axis=0), axis=1)))
+        out.append(TagDetection(tag_id, px, size, best, alt, err, err_alt, side))
+    return out
+
+
+def tangent_error(map_T_true: np.ndarray, map_T_est: np.ndarray) -> np.ndarray:
+    """xi with map_T_est = map_T_true @ Exp(xi) (first order), order (r, t)."""
+    from scipy.spatial.transform import Rotation
+
+    delta = invert(map_T_true) @ map_T_est
+    return np.concatenate([Rotation.from_matrix(delta[:3, :3]).as_rotvec(), delta[:3, 3]])
+
+
+POSES = [
+    look_at([2.2, 2.0, 1.2], [0.5, 0.5, 0.5]),
+    look_at([1.8, 2.5, 0.9], [0.4, 0.6, 0.6]),
+    look_at([2.6, 1.6, 1.6], [0.6, 0.5, 0.3]),
+]
+
+
+# -- pnp accuracy ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "camera", [PINHOLE, DISTORTED, FISHEYE], ids=["pinhole", "radtan", "fisheye"]
+)
+def test_pnp_recovers_the_true_pose_within_its_covariance(camera):
+    rng = np.random.default_rng(1)
+    tag_map = corner_map()
+    localizer = Localizer(camera)
+    for map_T_camera in POSES:
+        tags = detections(camera, tag_map, map_T_camera, 0.15, rng)
+        assert len(tags) >= 6
+        result = localizer.localize(tags, tag_map)
+        assert result.status == Status.FIX and result.method == Method.PNP
+        assert result.tags_used == sorted(t.id for t in tags)
+        position_error = np.linalg.norm(result.map_T_camera[:3, 3] - map_T_camera[:3, 3])
+        scale = 500.0 / camera.fx  # bounds for 0.15 px at ~2.5 m with f = 500 px
+        assert position_error < 0.003 * scale
+        assert math.degrees(rotation_error(result.map_T_camera, map_T_camera)) < 0.1 * scale
+        xi = tangent_error(map_T_camera, result.map_T_camera)
+        assert xi @ np.linalg.solve(result.covariance, xi) < 25.0  # chi2(6) far tail
+        assert 0.05 < result.reprojection_rms < 0.4
+
+
+def test_noise_free_corners_give_the_exact_pose():
+    tag_map = corner_map()
+    result = Localizer(DISTORTED).localize(
+        detections(DISTORTED, tag_map, POSES[0], 0.0, np.random.default_rng(0)), tag_map
+    )
+    assert np.allclose(result.map_T_camera, POSES[0], atol=1e-7)
+    assert result.reprojection_rms < 1e-5
+
+
+def test_map_tag_size_wins_over_the_detector_size():
+    rng = np.random.default_rng(2)
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, POSES[1], 0.1, rng, size_of=lambda i: 0.10)
+    result = Localizer(PINHOLE).localize(tags, tag_map)
+    assert result.ok
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - POSES[1][:3, 3]) < 0.003
+    single = Localizer(PINHOLE).localize(
+        detections(
+            PINHOLE,
+            tag_map,
+            look_at([0.8, 1.0, 0.6], [0.0, 0.6, 0.5]),
+            0.1,
+            rng,
+            ids=[0],
+            size_of=lambda i: 0.10,
+        ),
+        tag_map,
+    )
+    assert single.ok
+    assert np.linalg.norm(single.map_T_camera[:3, 3] - [0.8, 1.0, 0.6]) < 0.01
+
+
+def test_covariance_is_consistent_nees_near_six():
+    """Normalized estimation error squared over many noisy trials averages to 6."""
+    rng = np.random.default_rng(3)
+    tag_map = corner_map()
+    plain = Localizer(PINHOLE, LocalizerConfig(sigma_px=0.2, inflate_covariance=False))
+    inflated = Localizer(PINHOLE, LocalizerConfig(sigma_px=0.2))
+    nees_plain, nees_inflated = [], []
+    for trial in range(200):
+        map_T_camera = POSES[trial % len(POSES)]
+        tags = detections(PINHOLE, tag_map, map_T_camera, 0.2, rng)
+        for localizer, out in ((plain, nees_plain), (inflated, nees_inflated)):
+            result = localizer.localize(tags, tag_map)
+            xi = tangent_error(map_T_camera, result.map_T_camera)
+            out.append(float(xi @ np.linalg.solve(result.covariance, xi)))
+    # chi2(6): mean 6, std of a 200-trial mean 0.17.
+    assert 5.3 < np.mean(nees_plain) < 6.7
+    assert 4.8 < np.mean(nees_inflated) <= np.mean(nees_plain)
+    # Too small a sigma shows up as inconsistency unless inflated by the residual.
+    rng = np.random.default_rng(4)
+    tags = detections(PINHOLE, tag_map, POSES[0], 0.6, rng)
+    small = Localizer(PINHOLE, LocalizerConfig(sigma_px=0.2)).localize(tags, tag_map)
+    fixed = Localizer(PINHOLE, LocalizerConfig(sigma_px=0.2, inflate_covariance=False)).localize(
+        tags, tag_map
+    )
+    assert np.trace(small.covariance) > 4.0 * np.trace(fixed.covariance)
+
+
+def test_position_covariance_in_the_map_frame():
+    rng = np.random.default_rng(5)
+    tag_map = corner_map()
+    result = Localizer(PINHOLE).localize(detections(PINHOLE, tag_map, POSES[0], 0.15, rng), tag_map)
+    R = result.map_T_camera[:3, :3]
+    assert np.allclose(result.position_covariance_map, R @ result.covariance[3:, 3:] @ R.T)
+    assert np.all(np.linalg.eigvalsh(result.covariance) > 0)
+
+
+# -- outliers ----------------------------------------------------------------------------
+
+
+def moved(tag_map: TagMap, tag_id: int, offset) -> TagMap:
+    tags = dict(tag_map.tags)
+    old = tags[tag_id]
+    T = old.map_T_tag.copy()
+    T[:3, 3] += offset
+    tags[tag_id] = Tag(tag_id, old.size, T)
+    return tag_map.with_tags(tags)
+
+
+@pytest.mark.parametrize("tag_id", [0, 5, 9])
+def test_a_moved_tag_is_rejected_and_named(tag_id):
+    rng = np.random.default_rng(6)
+    true_map = corner_map()
+    wrong_map = moved(true_map, tag_id, [0.0, 0.0, 0.20] if tag_id != 9 else [0.2, 0.0, 0.0])
+    tags = detections(PINHOLE, true_map, POSES[0], 0.15, rng)
+    assert tag_id in {t.id for t in tags}
+    result = Localizer(PINHOLE).localize(tags, wrong_map)
+    assert result.ok
+    assert tag_id not in result.tags_used
+    assert result.tags_rejected[tag_id].startswith(TagReason.OUTLIER)
+    assert len(result.tags_used) == len(tags) - 1
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - POSES[0][:3, 3]) < 0.003
+    assert math.degrees(rotation_error(result.map_T_camera, POSES[0])) < 0.1
+
+
+def test_two_moved_tags_are_both_rejected():
+    rng = np.random.default_rng(7)
+    true_map = corner_map()
+    wrong_map = moved(moved(true_map, 1, [0.0, -0.3, 0.0]), 6, [0.0, 0.0, 0.15])
+    tags = detections(PINHOLE, true_map, POSES[0], 0.15, rng)
+    result = Localizer(PINHOLE).localize(tags, wrong_map)
+    assert result.ok
+    assert {1, 6} <= set(result.tags_rejected)
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - POSES[0][:3, 3]) < 0.003
+
+
+def test_two_disagreeing_tags_are_an_outlier_dropout():
+    rng = np.random.default_rng(8)
+    true_map = corner_map()
+    wrong_map = moved(true_map, 1, [0.0, 0.0, 0.25])
+    tags = detections(PINHOLE, true_map, POSES[0], 0.15, rng, ids=[0, 1])
+    assert len(tags) == 2
+    result = Localizer(PINHOLE).localize(tags, wrong_map)
+    assert result.status == Status.DROPOUT and result.reason == Reason.OUTLIER
+    assert result.map_T_camera is None
+    # With the true map the same two tags agree.
+    assert Localizer(PINHOLE).localize(tags, true_map).ok
+
+
+# -- single tag and ambiguity ------------------------------------------------------------
+
+
+FAR_SINGLE = look_at([3.2, 2.2, 1.0], [0.0, 0.6, 0.5])  # tag 0 at ~3.6 m, oblique
+
+
+def test_a_close_single_tag_is_unambiguous():
+    rng = np.random.default_rng(9)
+    tag_map = corner_map()
+    map_T_camera = look_at([0.5, 1.0, 0.8], [0.0, 0.6, 0.5])
+    tags = detections(PINHOLE, tag_map, map_T_camera, 0.15, rng, ids=[0])
+    result = Localizer(PINHOLE).localize(tags, tag_map)
+    assert result.ok and not result.used_prior
+    assert result.tags_used == [0]
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - map_T_camera[:3, 3]) < 0.005
+
+
+def test_a_far_single_tag_is_ambiguous_without_a_previous_pose():
+    rng = np.random.default_rng(10)
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, FAR_SINGLE, 0.15, rng, ids=[0])
+    assert len(tags) == 1
+    twins_apart = rotation_error(tags[0].camera_T_tag, tags[0].camera_T_tag_alt)
+    assert math.degrees(twins_apart) > 10.0  # a real flip, not two copies of one pose
+    result = Localizer(PINHOLE).localize(tags, tag_map)
+    assert result.status == Status.DROPOUT and result.reason == Reason.AMBIGUOUS
+
+
+def test_the_previous_fix_resolves_single_tag_ambiguity():
+    """A multi-tag fix, then frames where only one far tag is seen: no flips."""
+    rng = np.random.default_rng(11)
+    tag_map = corner_map()
+    localizer = Localizer(PINHOLE)
+    assert localizer.localize(detections(PINHOLE, tag_map, FAR_SINGLE, 0.15, rng), tag_map).ok
+    errors = []
+    for step in range(40):
+        map_T_camera = FAR_SINGLE.copy()
+        map_T_camera[:3, 3] += [0.005 * step, -0.003 * step, 0.002 * step]
+        tags = detections(PINHOLE, tag_map, map_T_camera, 0.15, rng, ids=[0])
+        result = localizer.localize(tags, tag_map)
+        assert result.ok
+        errors.append(math.degrees(rotation_error(result.map_T_camera, map_T_camera)))
+    assert max(errors) < 5.0  # a flip is ~20 degrees or more here
+    assert localizer.last_map_T_camera is not None
+    localizer.reset()
+    assert localizer.last_map_T_camera is None
+    assert localizer.localize(tags, tag_map).reason == Reason.AMBIGUOUS
+
+
+def test_a_given_prior_picks_the_twin_closest_to_it():
+    rng = np.random.default_rng(12)
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, FAR_SINGLE, 0.15, rng, ids=[0])
+    flipped = tag_map[0].map_T_tag @ invert(tags[0].camera_T_tag_alt)
+    if rotation_error(flipped, FAR_SINGLE) < rotation_error(
+        tag_map[0].map_T_tag @ invert(tags[0].camera_T_tag), FAR_SINGLE
+    ):
+        flipped = tag_map[0].map_T_tag @ invert(tags[0].camera_T_tag)
+    localizer = Localizer(PINHOLE)
+    near_truth = localizer.localize(tags, tag_map, prior_map_T_camera=FAR_SINGLE)
+    assert near_truth.ok and near_truth.used_prior
+    assert math.degrees(rotation_error(near_truth.map_T_camera, FAR_SINGLE)) < 5.0
+    near_flip = Localizer(PINHOLE).localize(tags, tag_map, prior_map_T_camera=flipped)
+    assert near_flip.ok and near_flip.used_prior
+    assert math.degrees(rotation_error(near_flip.map_T_camera, flipped)) < 5.0
+    # A prior far from both twins tells nothing.
+    away = look_at([3.2, 2.2, 1.0], [3.2, 5.0, 1.0])
+    far_prior = Localizer(PINHOLE).localize(tags, tag_map, prior_map_T_camera=away)
+    assert far_prior.reason == Reason.AMBIGUOUS
+
+
+# -- dropout reasons and bad input -------------------------------------------------------
+
+
+def test_every_dropout_reason():
+    rng = np.random.default_rng(13)
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, POSES[0], 0.15, rng)
+    localizer = Localizer(PINHOLE)
+    for method in ("pnp", "trilateration"):
+        assert localizer.localize(tags, None, method).reason == Reason.NO_MAP
+        assert localizer.localize([], tag_map, method).reason == Reason.NO_TAGS
+        assert localizer.localize([], None, method).reason == Reason.NO_MAP
+        other_map = TagMap({99: Tag(99, 0.15, np.eye(4))})
+        unknown = localizer.localize(tags, other_map, method)
+        assert unknown.reason == Reason.TOO_FEW_TAGS
+        assert unknown.tags_rejected == {t.id: TagReason.NOT_IN_MAP for t in tags}
+        assert unknown.method == method and unknown.map_T_camera is None
+    three = localizer.localize(tags[:3], tag_map, "trilateration")
+    assert three.reason == Reason.TOO_FEW_TAGS
+    assert localizer.localize(tags[:3], tag_map, "pnp").ok
+
+
+def test_duplicate_ids_are_rejected():
+    rng = np.random.default_rng(14)
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, POSES[0], 0.15, rng)
+    twin = TagDetection(
+        tags[0].id,
+        tags[1].corners,
+        tags[1].size,
+        tags[1].camera_T_tag,
+        tags[1].camera_T_tag_alt,
+        0.1,
+        0.2,
+        30.0,
+    )
+    result = Localizer(PINHOLE).localize([*tags, twin], tag_map)
+    assert result.ok
+    assert result.tags_rejected == {tags[0].id: TagReason.DUPLICATE_ID}
+    assert tags[0].id not in result.tags_used
+
+
+def test_bad_arguments_raise():
+    localizer = Localizer(PINHOLE)
+    with pytest.raises(LocalizationError, match="method"):
+        localizer.localize([], corner_map(), "magic")
+    with pytest.raises(LocalizationError, match="prior_map_T_camera"):
+        localizer.localize([], corner_map(), prior_map_T_camera=np.full((4, 4), np.nan))
+    with pytest.raises(LocalizationError, match="sigma_px"):
+        LocalizerConfig(sigma_px=0.0)
+    with pytest.raises(LocalizationError, match="ambiguity_ratio"):
+        LocalizerConfig(ambiguity_ratio=1.5)
+
+
+def test_result_reasons_are_plain_strings():
+    result = Localizer(PINHOLE).localize([], None)
+    assert isinstance(result, LocalizationResult)
+    assert result.reason == "no_map" and result.status == "dropout" and result.method == "pnp"
+    assert {r.value for r in Reason} == {
+        "no_tags",
+        "too_few_tags",
+        "ambiguous",
+        "outlier",
+        "no_map",
+    }
+
+
+# -- trilateration -----------------------------------------------------------------------
+
+
+def test_trilateration_with_exact_ranges_is_exact():
+    tag_map = corner_map()
+    tags = detections(PINHOLE, tag_map, POSES[0], 0.0, np.random.default_rng(0))
+    result = Localizer(PINHOLE).localize(tags, tag_map, "trilateration")
+    assert result.ok and result.method == Method.TRILATERATION
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - POSES[0][:3, 3]) < 1e-6
+    assert math.degrees(rotation_error(result.map_T_camera, POSES[0])) < 0.01
+
+
+def test_trilateration_from_coplanar_tags_on_one_wall():
+    rng = np.random.default_rng(15)
+    tag_map = corner_map()
+    map_T_camera = look_at([2.0, 0.9, 0.8], [0.0, 0.9, 0.8])
+    tags = detections(PINHOLE, tag_map, map_T_camera, 0.0, rng, ids=[0, 1, 2, 3])
+    assert len(tags) == 4
+    result = Localizer(PINHOLE).localize(tags, tag_map, "trilateration")
+    assert result.ok
+    assert np.linalg.norm(result.map_T_camera[:3, 3] - map_T_camera[:3, 3]) < 1e-4
+
+
+def test_trilateration_is_far_less_accurate_than_pnp_and_its_covariance_says_so():
+    rng = np.random.default_rng(16)
+    tag_map = corner_map()
+    localizer = Localizer(PINHOLE)
+    tri_errors, pnp_errors, tri_nees = [], [], []
+    for trial in range(60):
+        map_T_camera = POSES[trial % len(POSES)]
+        tags = detections(PINHOLE, tag_map, map_T_camera, 0.15, rng)
+        tri = localizer.localize(tags, tag_map, "trilateration")
+        pnp = localizer.localize(tags, tag_map, "pnp")
+        e = tri.map_T_camera[:3, 3] - map_T_camera[:3, 3]
+        tri_errors.append(np.linalg.norm(e))
+        pnp_errors.append(np.linalg.norm(pnp.map_T_camera[:3, 3] - map_T_camera[:3, 3]))
+        tri_nees.append(float(e @ np.linalg.solve(tri.position_covariance_map, e)))
+        assert tri.covariance[0, 0] == pytest.approx(1.0)
+    assert np.sqrt(np.mean(np.square(tri_errors))) > 3 * np.sqrt(np.mean(np.square(pnp_errors)))
+    assert 1.0 < np.mean(tri_nees) < 9.0  # chi2(3) has mean 3; the range model is rough
