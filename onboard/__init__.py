@@ -1,0 +1,1 @@
+"""tagdock onboard: the agent that runs on the vehicle (camera, Zenoh, MAVLink)."""

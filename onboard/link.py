@@ -1,0 +1,127 @@
+"""The agent's Zenoh side: one session, the CONTRACT keys, a liveliness token.
+
+Keys (CONTRACT.md): ``tagdock/VEHICLE/detections``, ``pose``, ``status``,
+``image`` (JPEG bytes) are published; ``tagdock/VEHICLE/map`` is subscribed and
+its payloads are queued raw for the agent loop, which validates and swaps maps
+between frames (the callback only enqueues); ``tagdock/VEHICLE/alive`` is a
+liveliness token held while the agent runs.
+"""
+
+from __future__ import annotations
+
+import json
+import queue
+from pathlib import Path
+
+import zenoh
+from pydantic import BaseModel
+
+from tagdock.errors import TagdockError
+from tagdock.messages import encode
+
+
+class LinkError(TagdockError):
+    """A Zenoh configuration or session that cannot be opened."""
+
+
+def keys(vehicle: str) -> dict[str, str]:
+    """The key expression of every CONTRACT topic for one vehicle."""
+    base = f"tagdock/{vehicle}"
+    names = ("detections", "pose", "status", "map", "image", "alive")
+    return {name: f"{base}/{name}" for name in names}
+
+
+def zenoh_config(
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    config_file: Path | None = None,
+    mode: str = "peer",
+) -> zenoh.Config:
+    """A zenoh config: peer mode, the given endpoints, multicast scouting off
+    whenever an endpoint is given. A config file is the base; flags override it."""
+    try:
+        conf = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    except zenoh.ZError as exc:
+        raise LinkError(f"{config_file}: not a valid zenoh config ({exc})") from None
+    try:
+        if config_file is None:
+            conf.insert_json5("mode", json.dumps(mode))
+        if listen:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if connect:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if listen or connect:
+            conf.insert_json5("scouting/multicast/enabled", "false")
+    except zenoh.ZError as exc:
+        raise LinkError(f"zenoh endpoints {listen or []} {connect or []}: {exc}") from None
+    return conf
+
+
+class AgentLink:
+    """The agent's Zenoh session. Use as a context manager; not thread-safe for
+    publishing (the agent loop is the only publisher)."""
+
+    def __init__(self, config: zenoh.Config, vehicle: str, inbox_size: int = 8) -> None:
+        self.config = config
+        self.vehicle = vehicle
+        self.keys = keys(vehicle)
+        self.maps: queue.Queue[bytes] = queue.Queue(maxsize=inbox_size)
+        self.maps_dropped = 0
+        self._session: zenoh.Session | None = None
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscriber: zenoh.Subscriber | None = None
+        self._token: zenoh.LivelinessToken | None = None
+
+    def open(self) -> AgentLink:
+        try:
+            self._session = zenoh.open(self.config)
+        except zenoh.ZError as exc:
+            raise LinkError(f"cannot open zenoh session: {exc}") from None
+        s = self._session
+        for name in ("detections", "pose", "status"):
+            self._publishers[name] = s.declare_publisher(
+                self.keys[name], encoding="application/json"
+            )
+        self._publishers["image"] = s.declare_publisher(self.keys["image"], encoding="image/jpeg")
+        self._subscriber = s.declare_subscriber(self.keys["map"], self._on_map)
+        self._token = s.liveliness().declare_token(self.keys["alive"])
+        return self
+
+    def _on_map(self, sample: zenoh.Sample) -> None:
+        try:
+            self.maps.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self.maps_dropped += 1
+
+    def publish(self, name: str, message: BaseModel) -> None:
+        """Publish a wire message on ``tagdock/VEHICLE/<name>``."""
+        self._publishers[name].put(encode(message))
+
+    def publish_image(self, jpeg: bytes) -> None:
+        self._publishers["image"].put(jpeg)
+
+    def pending_maps(self) -> list[bytes]:
+        """Map payloads received since the last call, oldest first."""
+        out = []
+        while True:
+            try:
+                out.append(self.maps.get_nowait())
+            except queue.Empty:
+                return out
+
+    def close(self) -> None:
+        for handle in (self._token, self._subscriber, *self._publishers.values()):
+            if handle is not None:
+                handle.undeclare()
+        self._token = None
+        self._subscriber = None
+        self._publishers = {}
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    def __enter__(self) -> AgentLink:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,619 @@
+"""ArduSub bridge: vision fixes out, attitude and depth in, over MAVLink 2.
+
+Frames, stated once here:
+
+- ``map``: the tag map, right-handed, z up (CONTRACT.md).
+- ``ned``: ArduSub's local frame, x north, y east, z down. ``ned_T_map`` is set by
+  the compass heading of the map's +x axis and the map origin in NED
+  (:func:`make_ned_T_map`).
+- ``body``: the vehicle, FRD (x forward, y right, z down). ``camera``: OpenCV
+  optical (x right, y down, z forward). ``body_T_camera`` is set by the camera's
+  position in the body frame and its mount roll/pitch/yaw (:func:`make_body_T_camera`;
+  0,0,0 is a camera looking forward).
+- MAVLink attitudes are roll, pitch, yaw (ZYX, radians) of ``ned_R_body``;
+  MAVLink quaternions are ``[w, x, y, z]`` (converted here, nowhere else).
+- Covariances in tagdock are 6x6 (rx, ry, rz, tx, ty, tz) for a right perturbation
+  in the camera frame (``map_T_camera @ Exp(xi)``); MAVLink's are (x, y, z, roll,
+  pitch, yaw) in NED and euler angles, sent as the 21-float upper triangle.
+
+The encoders and decoders are pure functions over pymavlink's message classes;
+:class:`MavlinkBridge` is the one place that opens a connection.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
+
+from tagdock.geometry import invert, make_transform, matrix_to_quaternion_xyzw, skew
+from tagdock.messages import LinkState
+
+log = logging.getLogger("tagdock.agent.mavlink")
+
+# camera optical axes expressed in a forward-looking mount frame (FRD)
+MOUNT_R_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+GRAVITY = 9.80665
+QUALITY_WORST_STD_M = 0.5  # position std at which ODOMETRY quality reaches 0
+ROTATION_DRIFT_RAD_S = 0.005  # attitude growth while propagating with the autopilot's attitude
+DEPTH_STD_M = 0.05
+
+
+# --- frames ------------------------------------------------------------------------------
+
+
+def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (aerospace ZYX)."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def euler_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) of a rotation, ZYX."""
+    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
+    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
+    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
+    return roll, pitch, yaw
+
+
+def make_ned_T_map(heading_deg: float = 0.0, origin_ned: list[float] | None = None) -> np.ndarray:
+    """``ned_T_map`` for a z-up map whose +x axis points at compass ``heading_deg``."""
+    h = math.radians(heading_deg)
+    x_axis = [math.cos(h), math.sin(h), 0.0]
+    y_axis = [math.sin(h), -math.cos(h), 0.0]  # 90 degrees left of x, seen from above
+    z_axis = [0.0, 0.0, -1.0]
+    R = np.array([x_axis, y_axis, z_axis]).T
+    return make_transform(R, np.array(origin_ned or [0.0, 0.0, 0.0], dtype=float))
+
+
+def make_body_T_camera(
+    position: list[float] | None = None, rpy_deg: list[float] | None = None
+) -> np.ndarray:
+    """``body_T_camera`` from the camera's position (body FRD, m) and mount angles."""
+    roll, pitch, yaw = (math.radians(a) for a in (rpy_deg or [0.0, 0.0, 0.0]))
+    R = rotation_from_euler(roll, pitch, yaw) @ MOUNT_R_OPTICAL
+    return make_transform(R, np.array(position or [0.0, 0.0, 0.0], dtype=float))
+
+
+def adjoint(a_T_b: np.ndarray) -> np.ndarray:
+    """6x6 adjoint in (rotation, translation) tangent order: ``xi_a = Ad @ xi_b``."""
+    R, p = a_T_b[:3, :3], a_T_b[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, :3] = skew(p) @ R
+    out[3:, 3:] = R
+    return out
+
+
+def euler_rate_matrix(roll: float, pitch: float) -> np.ndarray:
+    """d(roll, pitch, yaw) = W @ omega_body for a small body-frame rotation omega."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = math.cos(pitch)
+    cp = math.copysign(max(abs(cp), 1e-6), cp)
+    tp = math.sin(pitch) / cp
+    return np.array([[1.0, sr * tp, cr * tp], [0.0, cr, -sr], [0.0, sr / cp, cr / cp]])
+
+
+@dataclass(frozen=True, eq=False)
+class NedPose:
+    """A vehicle pose for ArduSub: ``ned_T_body`` and its 6x6 covariance in MAVLink's
+    order (x, y, z, roll, pitch, yaw), or None."""
+
+    ned_T_body: np.ndarray
+    covariance: np.ndarray | None
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.ned_T_body[:3, 3]
+
+    @property
+    def euler(self) -> tuple[float, float, float]:
+        return euler_from_rotation(self.ned_T_body[:3, :3])
+
+
+def _tangent_to_mavlink(ned_T_body: np.ndarray, body_T_camera: np.ndarray) -> np.ndarray:
+    """J with (x, y, z, roll, pitch, yaw) perturbation = J @ xi_camera."""
+    Ad = adjoint(body_T_camera)  # xi_body = Ad @ xi_camera
+    roll, pitch, _ = euler_from_rotation(ned_T_body[:3, :3])
+    M = np.zeros((6, 6))
+    M[:3, 3:] = ned_T_body[:3, :3]
+    M[3:, :3] = euler_rate_matrix(roll, pitch)
+    return M @ Ad
+
+
+def to_ned(
+    map_T_camera: np.ndarray,
+    covariance: np.ndarray | None,
+    ned_T_map: np.ndarray,
+    body_T_camera: np.ndarray,
+) -> NedPose:
+    """A camera fix in the map as the vehicle's pose in NED, covariance carried over."""
+    ned_T_body = ned_T_map @ map_T_camera @ invert(body_T_camera)
+    cov = None
+    if covariance is not None:
+        J = _tangent_to_mavlink(ned_T_body, body_T_camera)
+        cov = J @ np.asarray(covariance, dtype=float) @ J.T
+        cov = 0.5 * (cov + cov.T)
+    return NedPose(ned_T_body, cov)
+
+
+def from_ned(
+    pose: NedPose, ned_T_map: np.ndarray, body_T_camera: np.ndarray
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The inverse of :func:`to_ned`: ``(map_T_camera, covariance)`` in tagdock's order."""
+    map_T_camera = invert(ned_T_map) @ pose.ned_T_body @ body_T_camera
+    if pose.covariance is None:
+        return map_T_camera, None
+    Jinv = np.linalg.inv(_tangent_to_mavlink(pose.ned_T_body, body_T_camera))
+    cov = Jinv @ pose.covariance @ Jinv.T
+    return map_T_camera, 0.5 * (cov + cov.T)
+
+
+def upper_triangle(covariance: np.ndarray | None) -> list[float]:
+    """The 21 floats MAVLink wants (row-major upper triangle); NaN first if unknown."""
+    if covariance is None:
+        return [math.nan] + [0.0] * 20
+    c = np.asarray(covariance, dtype=float)
+    return [float(c[i, j]) for i in range(6) for j in range(i, 6)]
+
+
+def from_upper_triangle(values: list[float]) -> np.ndarray:
+    c = np.zeros((6, 6))
+    k = 0
+    for i in range(6):
+        for j in range(i, 6):
+            c[i, j] = c[j, i] = values[k]
+            k += 1
+    return c
+
+
+def quality(covariance: np.ndarray | None) -> int:
+    """ODOMETRY quality 0..100 from the position covariance (100 = certain)."""
+    if covariance is None:
+        return 0
+    std = math.sqrt(max(float(np.trace(covariance[:3, :3])) / 3.0, 0.0))
+    return max(1, min(100, round(100 * (1.0 - std / QUALITY_WORST_STD_M))))
+
+
+# --- encoders ----------------------------------------------------------------------------
+
+
+def vision_position_estimate(
+    pose: NedPose, usec: int, reset_counter: int
+) -> mavlink2.MAVLink_vision_position_estimate_message:
+    x, y, z = (float(v) for v in pose.position)
+    roll, pitch, yaw = pose.euler
+    return mavlink2.MAVLink_vision_position_estimate_message(
+        usec, x, y, z, roll, pitch, yaw, upper_triangle(pose.covariance), reset_counter % 256
+    )
+
+
+def odometry(
+    pose: NedPose,
+    usec: int,
+    reset_counter: int,
+    velocity_body: np.ndarray,
+    velocity_covariance: np.ndarray | None = None,
+) -> mavlink2.MAVLink_odometry_message:
+    """ODOMETRY in MAV_FRAME_LOCAL_FRD (here: NED) with body-frame velocity."""
+    x, y, z = (float(v) for v in pose.position)
+    qx, qy, qz, qw = (float(v) for v in matrix_to_quaternion_xyzw(pose.ned_T_body[:3, :3]))
+    vx, vy, vz = (float(v) for v in velocity_body)
+    vel_cov = np.zeros((6, 6)) if velocity_covariance is None else velocity_covariance
+    return mavlink2.MAVLink_odometry_message(
+        usec,
+        mavlink2.MAV_FRAME_LOCAL_FRD,
+        mavlink2.MAV_FRAME_BODY_FRD,
+        x,
+        y,
+        z,
+        [qw, qx, qy, qz],
+        vx,
+        vy,
+        vz,
+        math.nan,
+        math.nan,
+        math.nan,
+        upper_triangle(pose.covariance),
+        upper_triangle(vel_cov),
+        reset_counter % 256,
+        mavlink2.MAV_ESTIMATOR_TYPE_VISION,
+        quality(pose.covariance),
+    )
+
+
+def heartbeat() -> mavlink2.MAVLink_heartbeat_message:
+    """A visual-odometry companion's heartbeat."""
+    return mavlink2.MAVLink_heartbeat_message(
+        mavlink2.MAV_TYPE_ONBOARD_CONTROLLER,
+        mavlink2.MAV_AUTOPILOT_INVALID,
+        0,
+        0,
+        mavlink2.MAV_STATE_ACTIVE,
+        3,
+    )
+
+
+# --- decoders ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Attitude:
+    """The autopilot's attitude: ``ned_R_body`` and its roll, pitch, yaw (rad)."""
+
+    roll: float
+    pitch: float
+    yaw: float
+
+    @property
+    def ned_R_body(self) -> np.ndarray:
+        return rotation_from_euler(self.roll, self.pitch, self.yaw)
+
+
+def decode_attitude(msg: Any) -> Attitude | None:
+    """ATTITUDE → Attitude; None for non-finite angles."""
+    values = (float(msg.roll), float(msg.pitch), float(msg.yaw))
+    if not all(math.isfinite(v) for v in values):
+        return None
+    return Attitude(*values)
+
+
+def depth_from_scaled_pressure(
+    msg: Any, surface_pressure_hpa: float = 1013.25, water_density: float = 1000.0
+) -> float | None:
+    """Depth (m, down positive) from SCALED_PRESSURE2's absolute pressure (hPa)."""
+    press = float(msg.press_abs)
+    if not math.isfinite(press) or press <= 0:
+        return None
+    return (press - surface_pressure_hpa) * 100.0 / (water_density * GRAVITY)
+
+
+def depth_from_vfr_hud(msg: Any) -> float | None:
+    """Depth (m, down positive) from VFR_HUD.alt (ArduSub reports depth as -alt)."""
+    alt = float(msg.alt)
+    return -alt if math.isfinite(alt) else None
+
+
+# --- propagation -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Anchor:
+    """The last fix and the autopilot's attitude and depth at that moment."""
+
+    stamp: float
+    pose: NedPose
+    attitude: Attitude | None
+    depth: float | None
+
+
+def propagate(
+    anchor: Anchor,
+    stamp: float,
+    attitude: Attitude | None,
+    depth: float | None,
+    sigma_rate: float,
+) -> NedPose | None:
+    """Carry a fix forward with the autopilot's attitude and depth.
+
+    Orientation: the fix's ``ned_R_body`` turned by the autopilot's rotation since
+    the fix (so a compass offset between the map and the autopilot cancels).
+    Position: north and east held, down moved by the depth change. Covariance: the
+    fix's, with horizontal std growing by ``sigma_rate`` m/s and a small attitude
+    drift. None without attitude at both ends.
+    """
+    if anchor.attitude is None or attitude is None:
+        return None
+    dt = max(0.0, stamp - anchor.stamp)
+    delta = anchor.attitude.ned_R_body.T @ attitude.ned_R_body
+    R = anchor.pose.ned_T_body[:3, :3] @ delta
+    p = anchor.pose.position.copy()
+    have_depth = depth is not None and anchor.depth is not None
+    if have_depth:
+        p[2] += depth - anchor.depth
+    base = anchor.pose.covariance
+    cov = np.diag([1e-4] * 6) if base is None else base.copy()
+    grow = np.zeros(6)
+    grow[0] = grow[1] = (sigma_rate * dt) ** 2
+    grow[2] = DEPTH_STD_M**2 if have_depth else (sigma_rate * dt) ** 2
+    grow[3:] = (ROTATION_DRIFT_RAD_S * dt) ** 2
+    cov = cov + np.diag(grow)
+    return NedPose(make_transform(R, p), cov)
+
+
+class ResetCounter:
+    """MAVLink ``reset_counter``: bumps on map swaps and on jumps between fixes."""
+
+    def __init__(self, jump_threshold_m: float) -> None:
+        self.jump_threshold_m = jump_threshold_m
+        self.value = 0
+        self._last: np.ndarray | None = None
+
+    def map_changed(self) -> None:
+        self.value = (self.value + 1) % 256
+        self._last = None
+
+    def update(self, position_ned: np.ndarray) -> int:
+        if self._last is not None and np.linalg.norm(position_ned - self._last) > (
+            self.jump_threshold_m
+        ):
+            self.value = (self.value + 1) % 256
+        self._last = np.array(position_ned, dtype=float)
+        return self.value
+
+
+# --- the connection ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class AutopilotState:
+    """The newest attitude and depth heard, with their monotonic receive times."""
+
+    attitude: Attitude | None = None
+    attitude_time: float | None = None
+    depth: float | None = None
+    depth_time: float | None = None
+    depth_source: str | None = None
+
+
+class MavlinkBridge:
+    """One MAVLink connection to ArduSub, run in a thread.
+
+    The thread receives ATTITUDE, SCALED_PRESSURE2 and VFR_HUD, sends HEARTBEAT at
+    ``heartbeat_rate`` and, after any error, closes and reconnects every
+    ``reconnect_s``. :meth:`send` is called from the agent loop and never raises.
+    ``state``: ``connecting``, ``waiting`` (open, autopilot not heard yet), ``ok``,
+    ``lost`` (silent for ``link_timeout``) or ``down`` (reconnecting).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        system: int = 1,
+        component: int = mavlink2.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY,
+        heartbeat_rate: float = 1.0,
+        depth_source: str = "auto",
+        surface_pressure_hpa: float = 1013.25,
+        water_density: float = 1000.0,
+        reconnect_s: float = 2.0,
+        link_timeout: float = 3.0,
+    ) -> None:
+        self.url = url
+        self.system = system
+        self.component = component
+        self.heartbeat_period = 1.0 / heartbeat_rate
+        self.depth_source = depth_source
+        self.surface_pressure_hpa = surface_pressure_hpa
+        self.water_density = water_density
+        self.reconnect_s = reconnect_s
+        self.link_timeout = link_timeout
+        self._conn: Any = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._autopilot = AutopilotState()
+        self._state = LinkState(state="connecting", detail=url)
+        self._last_heard: float | None = None
+        self.sent = 0
+        self.received = 0
+        self.reconnects = 0
+        self.send_errors = 0
+
+    # state --------------------------------------------------------------------------
+    @property
+    def state(self) -> LinkState:
+        with self._lock:
+            state = self._state
+        if state.state == "ok" and self._last_heard is not None:
+            silent = time.monotonic() - self._last_heard
+            if silent > self.link_timeout:
+                return LinkState(state="lost", detail=f"autopilot silent for {silent:.1f} s")
+        return state
+
+    def autopilot(self) -> AutopilotState:
+        with self._lock:
+            return self._autopilot
+
+    # lifecycle ----------------------------------------------------------------------
+    def start(self) -> MavlinkBridge:
+        self._thread = threading.Thread(target=self._run, name="mavlink", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self._close()
+
+    def __enter__(self) -> MavlinkBridge:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # sending ------------------------------------------------------------------------
+    def send(self, message: Any) -> bool:
+        """Send one message; False (counted, logged at debug) if the link is down."""
+        with self._lock:
+            conn = self._conn
+            if conn is None:
+                return False
+            try:
+                conn.mav.send(message)
+            except (OSError, ValueError) as exc:
+                self.send_errors += 1
+                log.debug("mavlink send failed: %s", exc)
+                return False
+        self.sent += 1
+        return True
+
+    # the thread ---------------------------------------------------------------------
+    def _open(self) -> None:
+        os.environ.setdefault("MAVLINK20", "1")
+        from pymavlink import mavutil
+
+        conn = mavutil.mavlink_connection(
+            self.url,
+            source_system=self.system,
+            source_component=self.component,
+            dialect="ardupilotmega",
+        )
+        with self._lock:
+            self._conn = conn
+            self._state = LinkState(state="waiting", detail=f"{self.url}: autopilot not heard yet")
+
+    def _close(self) -> None:
+        with self._lock:
+            conn, self._conn = self._conn, None
+        if conn is not None:
+            with contextlib.suppress(OSError):
+                conn.close()
+
+    def _run(self) -> None:
+        next_heartbeat = 0.0
+        while not self._stop.is_set():
+            try:
+                if self._conn is None:
+                    self._open()
+                    next_heartbeat = 0.0
+                now = time.monotonic()
+                if now >= next_heartbeat:
+                    self.send(heartbeat())
+                    next_heartbeat = now + self.heartbeat_period
+                msg = self._conn.recv_match(blocking=True, timeout=0.05)
+                if msg is not None:
+                    self._handle(msg)
+            except Exception as exc:  # pymavlink raises many types; the link must survive
+                log.warning(
+                    "mavlink %s: %s (reconnecting in %.0f s)", self.url, exc, self.reconnect_s
+                )
+                with self._lock:
+                    self._state = LinkState(state="down", detail=str(exc))
+                self._close()
+                self.reconnects += 1
+                self._stop.wait(self.reconnect_s)
+
+    def _handle(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            return
+        if msg.get_srcComponent() == self.component and msg.get_srcSystem() == self.system:
+            return  # our own echo
+        self.received += 1
+        now = time.monotonic()
+        self._last_heard = now
+        update: dict[str, Any] = {}
+        if kind == "ATTITUDE":
+            attitude = decode_attitude(msg)
+            if attitude is not None:
+                update = {"attitude": attitude, "attitude_time": now}
+        elif kind == "SCALED_PRESSURE2" and self.depth_source in ("auto", "scaled_pressure2"):
+            if self.depth_source == "scaled_pressure2" or self._autopilot.depth_source != "vfr_hud":
+                depth = depth_from_scaled_pressure(
+                    msg, self.surface_pressure_hpa, self.water_density
+                )
+                if depth is not None:
+                    update = {"depth": depth, "depth_time": now, "depth_source": "scaled_pressure2"}
+        elif kind == "VFR_HUD" and self.depth_source in ("auto", "vfr_hud"):
+            depth = depth_from_vfr_hud(msg)
+            if depth is not None:
+                update = {"depth": depth, "depth_time": now, "depth_source": "vfr_hud"}
+        with self._lock:
+            if update:
+                fields = {**self._autopilot.__dict__, **update}
+                self._autopilot = AutopilotState(**fields)
+            if self._state.state != "ok":
+                self._state = LinkState(state="ok", detail=f"{self.url}: autopilot heard")
+
+
+class VisionOutput:
+    """The agent's ArduSub side: fixes out as VISION_POSITION_ESTIMATE and/or
+    ODOMETRY, and poses carried through short dropouts with the autopilot's attitude
+    and depth (never sent to the autopilot, which propagates on its own)."""
+
+    def __init__(
+        self,
+        bridge: MavlinkBridge,
+        ned_T_map: np.ndarray,
+        body_T_camera: np.ndarray,
+        messages: str = "vpe",
+        jump_threshold_m: float = 0.5,
+        propagate_max_s: float = 2.0,
+        sigma_rate: float = 0.25,
+        max_autopilot_age_s: float = 1.0,
+    ) -> None:
+        self.bridge = bridge
+        self.ned_T_map = ned_T_map
+        self.body_T_camera = body_T_camera
+        self.messages = messages
+        self.resets = ResetCounter(jump_threshold_m)
+        self.propagate_max_s = propagate_max_s
+        self.sigma_rate = sigma_rate
+        self.max_autopilot_age_s = max_autopilot_age_s
+        self.anchor: Anchor | None = None
+        self._previous: tuple[float, NedPose] | None = None
+
+    def _fresh(self) -> tuple[Attitude | None, float | None]:
+        state = self.bridge.autopilot()
+        now = time.monotonic()
+        attitude = state.attitude
+        if state.attitude_time is None or now - state.attitude_time > self.max_autopilot_age_s:
+            attitude = None
+        depth = state.depth
+        if state.depth_time is None or now - state.depth_time > self.max_autopilot_age_s:
+            depth = None
+        return attitude, depth
+
+    def send_fix(
+        self, stamp: float, map_T_camera: np.ndarray, covariance: np.ndarray | None
+    ) -> NedPose:
+        pose = to_ned(map_T_camera, covariance, self.ned_T_map, self.body_T_camera)
+        reset = self.resets.update(pose.position)
+        usec = max(0, round(stamp * 1e6))
+        if self.messages in ("vpe", "both"):
+            self.bridge.send(vision_position_estimate(pose, usec, reset))
+        if self.messages in ("odometry", "both") and self._previous is not None:
+            t_prev, prev = self._previous
+            dt = stamp - t_prev
+            if 0 < dt <= 1.0:
+                velocity_ned = (pose.position - prev.position) / dt
+                velocity_body = pose.ned_T_body[:3, :3].T @ velocity_ned
+                self.bridge.send(odometry(pose, usec, reset, velocity_body))
+        self._previous = (stamp, pose)
+        attitude, depth = self._fresh()
+        self.anchor = Anchor(stamp, pose, attitude, depth)
+        return pose
+
+    def map_changed(self) -> None:
+        self.resets.map_changed()
+        self.anchor = None
+        self._previous = None
+
+    def propagate(self, stamp: float) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """``(map_T_camera, covariance)`` carried from the last fix, or None when there
+        is none, it is older than ``propagate_max_s`` or the autopilot is silent."""
+        anchor = self.anchor
+        if anchor is None or stamp - anchor.stamp > self.propagate_max_s:
+            return None
+        attitude, depth = self._fresh()
+        pose = propagate(anchor, stamp, attitude, depth, self.sigma_rate)
+        if pose is None:
+            return None
+        return from_ned(pose, self.ned_T_map, self.body_T_camera)

@@ -1,0 +1,431 @@
+"""MCAP recordings of the agent: writing them, and reading them back as a Dataset.
+
+Every message is JSON (``message_encoding="json"``) with a JSON schema. Topics:
+
+==========================  ==========================  ======================================
+topic                       schema                      payload
+==========================  ==========================  ======================================
+``/tagdock/detections``     ``tagdock.Detections``      the Zenoh ``detections`` payload
+``/tagdock/pose``           ``tagdock.Pose``            the Zenoh ``pose`` payload
+``/tagdock/status``         ``tagdock.Status``          the Zenoh ``status`` payload
+``/tagdock/camera_pose``    ``foxglove.PoseInFrame``    fixes, for Foxglove's 3-D panel
+``/tagdock/groundtruth``    ``foxglove.PoseInFrame``    true ``map_T_camera`` (sim sources)
+``/tagdock/image``          ``foxglove.CompressedImage`` images at the chosen rate
+``/mavlink/attitude``       ``tagdock.Attitude``        autopilot roll, pitch, yaw (NED, rad)
+``/mavlink/depth``          ``tagdock.Depth``           autopilot depth (m, down positive)
+==========================  ==========================  ======================================
+
+Foxglove messages carry, besides their own fields, ``stamp`` (the frame's time in
+seconds, exactly as in frames.csv) and ``frame`` (its index). The MCAP log time
+is the wall-clock time of writing. The camera model and tag spec are stored twice:
+as metadata ``tagdock`` (keys ``camera``, ``tags``, JSON text) and as attachments
+``camera.json``/``tags.json`` (``map_gt.json`` too when the source knows the true
+map), so a recording opens as a :class:`~tagdock.dataset.Dataset` for
+``tagdock map`` and ``tagdock localize``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import cv2
+import numpy as np
+from mcap.exceptions import McapError
+
+from tagdock.camera import CameraModel, parse_camera
+from tagdock.dataset import Dataset, Frame, FrameRef, parse_tags_json, tags_json
+from tagdock.detect import TagSpec
+from tagdock.errors import CameraError, DatasetError, MapError
+from tagdock.geometry import pose_to_transform, transform_to_pose
+from tagdock.messages import DetectionsMsg, PoseMsg, StatusMsg
+from tagdock.tagmap import TagMap, loads_map
+
+TOPICS = {
+    "detections": "/tagdock/detections",
+    "pose": "/tagdock/pose",
+    "status": "/tagdock/status",
+    "camera_pose": "/tagdock/camera_pose",
+    "groundtruth": "/tagdock/groundtruth",
+    "image": "/tagdock/image",
+    "attitude": "/mavlink/attitude",
+    "depth": "/mavlink/depth",
+}
+
+_TIME = {
+    "type": "object",
+    "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}},
+}
+_STAMP = {"stamp": {"type": "number"}, "frame": {"type": "integer"}}
+FOXGLOVE_COMPRESSED_IMAGE = {
+    "title": "foxglove.CompressedImage",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string"},
+        **_STAMP,
+    },
+}
+_VECTOR3 = {
+    "type": "object",
+    "properties": {k: {"type": "number"} for k in ("x", "y", "z")},
+}
+_QUATERNION = {
+    "type": "object",
+    "properties": {k: {"type": "number"} for k in ("x", "y", "z", "w")},
+}
+FOXGLOVE_POSE_IN_FRAME = {
+    "title": "foxglove.PoseInFrame",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "pose": {
+            "type": "object",
+            "properties": {"position": _VECTOR3, "orientation": _QUATERNION},
+        },
+        **_STAMP,
+    },
+}
+ATTITUDE_SCHEMA = {
+    "title": "tagdock.Attitude",
+    "type": "object",
+    "properties": {
+        "stamp": {"type": "number"},
+        "roll": {"type": "number"},
+        "pitch": {"type": "number"},
+        "yaw": {"type": "number"},
+    },
+}
+DEPTH_SCHEMA = {
+    "title": "tagdock.Depth",
+    "type": "object",
+    "properties": {
+        "stamp": {"type": "number"},
+        "depth": {"type": "number"},
+        "source": {"type": "string"},
+    },
+}
+
+
+def _schemas() -> dict[str, tuple[str, dict[str, Any]]]:
+    return {
+        "detections": ("tagdock.Detections", DetectionsMsg.model_json_schema()),
+        "pose": ("tagdock.Pose", PoseMsg.model_json_schema()),
+        "status": ("tagdock.Status", StatusMsg.model_json_schema()),
+        "camera_pose": ("foxglove.PoseInFrame", FOXGLOVE_POSE_IN_FRAME),
+        "groundtruth": ("foxglove.PoseInFrame", FOXGLOVE_POSE_IN_FRAME),
+        "image": ("foxglove.CompressedImage", FOXGLOVE_COMPRESSED_IMAGE),
+        "attitude": ("tagdock.Attitude", ATTITUDE_SCHEMA),
+        "depth": ("tagdock.Depth", DEPTH_SCHEMA),
+    }
+
+
+def _foxglove_time(stamp: float) -> dict[str, int]:
+    sec = math.floor(max(stamp, 0.0))
+    nsec = min(round((max(stamp, 0.0) - sec) * 1e9), 999_999_999)
+    return {"sec": int(sec), "nsec": int(nsec)}
+
+
+def pose_in_frame(stamp: float, frame: int, map_T_camera: np.ndarray, frame_id: str = "map"):
+    """A foxglove.PoseInFrame dict (plus ``stamp`` and ``frame``)."""
+    p, q = transform_to_pose(map_T_camera)
+    return {
+        "timestamp": _foxglove_time(stamp),
+        "frame_id": frame_id,
+        "pose": {
+            "position": dict(zip("xyz", (float(v) for v in p), strict=True)),
+            "orientation": dict(zip("xyzw", (float(v) for v in q), strict=True)),
+        },
+        "stamp": stamp,
+        "frame": frame,
+    }
+
+
+class RecordingWriter:
+    """Writes one MCAP recording. Call :meth:`set_source` once the camera model is
+    known, the ``write_*`` methods per message, and :meth:`close` at the end (a file
+    that was never closed still reads back, without its summary)."""
+
+    def __init__(self, path: str | Path, compression: str = "lz4") -> None:
+        from mcap.writer import CompressionType, Writer
+
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file: IO[bytes] | None = self.path.open("wb")
+        except OSError as exc:
+            raise DatasetError(f"{self.path}: cannot write recording ({exc.strerror})") from None
+        kind = {"lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}.get(
+            compression, CompressionType.NONE
+        )
+        self._writer = Writer(self._file, compression=kind)
+        self._writer.start(profile="", library="tagdock")
+        self._channels: dict[str, int] = {}
+        self._schema_ids: dict[str, int] = {}
+        self._source_written = False
+        self.messages = 0
+
+    def _channel(self, name: str) -> int:
+        if name not in self._channels:
+            schema_name, schema = _schemas()[name]
+            if schema_name not in self._schema_ids:
+                self._schema_ids[schema_name] = self._writer.register_schema(
+                    schema_name, "jsonschema", json.dumps(schema).encode()
+                )
+            self._channels[name] = self._writer.register_channel(
+                TOPICS[name], "json", self._schema_ids[schema_name]
+            )
+        return self._channels[name]
+
+    def _write(self, name: str, payload: bytes, log_time_ns: int | None = None) -> None:
+        if self._file is None:
+            raise DatasetError(f"{self.path}: recording is closed")
+        t = time.time_ns() if log_time_ns is None else log_time_ns
+        self._writer.add_message(self._channel(name), t, payload, t, self.messages)
+        self.messages += 1
+
+    def set_source(
+        self, camera: CameraModel, spec: TagSpec, map_gt: TagMap | None = None, **info: str
+    ) -> None:
+        """Store the camera model and tag spec (once; later calls are ignored)."""
+        if self._source_written:
+            return
+        camera_text = json.dumps(camera.to_json_dict())
+        tags_text = json.dumps(tags_json(spec))
+        self._writer.add_metadata("tagdock", {"camera": camera_text, "tags": tags_text, **info})
+        now = time.time_ns()
+        self._writer.add_attachment(
+            now, now, "camera.json", "application/json", camera_text.encode()
+        )
+        self._writer.add_attachment(now, now, "tags.json", "application/json", tags_text.encode())
+        if map_gt is not None:
+            data = map_gt.dumps().encode()
+            self._writer.add_attachment(now, now, "map_gt.json", "application/json", data)
+        self._source_written = True
+
+    def write_detections(self, msg: DetectionsMsg) -> None:
+        self._write("detections", msg.model_dump_json().encode())
+
+    def write_pose(self, msg: PoseMsg) -> None:
+        self._write("pose", msg.model_dump_json().encode())
+        map_T_camera = msg.map_T_camera() if msg.status == "fix" else None
+        if map_T_camera is not None:
+            data = pose_in_frame(msg.stamp, msg.frame, map_T_camera)
+            self._write("camera_pose", json.dumps(data).encode())
+
+    def write_status(self, msg: StatusMsg) -> None:
+        self._write("status", msg.model_dump_json().encode())
+
+    def write_groundtruth(self, stamp: float, frame: int, map_T_camera: np.ndarray) -> None:
+        self._write("groundtruth", json.dumps(pose_in_frame(stamp, frame, map_T_camera)).encode())
+
+    def write_image(self, stamp: float, frame: int, data: bytes, fmt: str = "jpeg") -> None:
+        """An already-encoded image (``fmt`` "jpeg" or "png")."""
+        payload = {
+            "timestamp": _foxglove_time(stamp),
+            "frame_id": "camera",
+            "data": base64.b64encode(data).decode("ascii"),
+            "format": fmt,
+            "stamp": stamp,
+            "frame": frame,
+        }
+        self._write("image", json.dumps(payload).encode())
+
+    def write_attitude(self, stamp: float, roll: float, pitch: float, yaw: float) -> None:
+        payload = {"stamp": stamp, "roll": roll, "pitch": pitch, "yaw": yaw}
+        self._write("attitude", json.dumps(payload).encode())
+
+    def write_depth(self, stamp: float, depth: float, source: str) -> None:
+        self._write(
+            "depth", json.dumps({"stamp": stamp, "depth": depth, "source": source}).encode()
+        )
+
+    def close(self) -> None:
+        if self._file is None:
+            return
+        self._writer.finish()
+        self._file.close()
+        self._file = None
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RecordingDataset(Dataset):
+    """A recording as a Dataset. ``frames`` are the recorded images when every
+    recorded detection frame has one (or no detections were recorded); otherwise
+    ``frames`` is empty and ``detections`` is the data, with the partial images in
+    ``image_frames``. ``extra`` holds ``poses`` and ``status`` payloads."""
+
+    image_frames: list[FrameRef]
+
+    def iter_frames(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
+        yield from self._iter_images(self.frames, start, stop)
+
+    def iter_image_frames(self, start: int = 0, stop: int | None = None) -> Iterator[Frame]:
+        yield from self._iter_images(self.image_frames, start, stop)
+
+    def _iter_images(self, refs: list[FrameRef], start: int, stop: int | None) -> Iterator[Frame]:
+        wanted = refs[start:stop]
+        if not wanted:
+            return
+        stamps = iter(wanted)
+        ref = next(stamps)
+        for payload in _iter_topic(self.path, TOPICS["image"]):
+            if payload.get("stamp") != ref.stamp or payload.get("frame") != ref.index:
+                continue
+            yield Frame(ref.index, ref.stamp, _decode_image(payload, self.path))
+            ref = next(stamps, None)
+            if ref is None:
+                return
+        raise DatasetError(f"{self.path}: image of frame {ref.index} is missing")
+
+
+def _decode_image(payload: dict[str, Any], path: Path) -> np.ndarray:
+    try:
+        data = np.frombuffer(base64.b64decode(payload["data"]), dtype=np.uint8)
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{path}: image of frame {payload.get('frame')} is not base64") from None
+    image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if image is None:
+        raise DatasetError(f"{path}: image of frame {payload.get('frame')} does not decode")
+    return image
+
+
+def _open_reader(path: Path):
+    from mcap.reader import make_reader
+
+    try:
+        stream = path.open("rb")
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read recording ({exc.strerror})") from None
+    return stream, make_reader(stream)
+
+
+def _iter_topic(path: Path, topic: str) -> Iterator[dict[str, Any]]:
+    stream, reader = _open_reader(path)
+    with stream:
+        try:
+            for _schema, _channel, message in reader.iter_messages(topics=[topic]):
+                yield json.loads(message.data)
+        except (McapError, ValueError, EOFError, OSError) as exc:
+            raise DatasetError(f"{path}: damaged recording ({exc})") from None
+
+
+def _read_all(
+    path: Path,
+) -> tuple[dict[str, list[dict[str, Any]]], dict[str, str], dict[str, bytes]]:
+    """(payloads by topic name, metadata 'tagdock', attachments by name)."""
+    names = {v: k for k, v in TOPICS.items()}
+    by_topic: dict[str, list[dict[str, Any]]] = {k: [] for k in TOPICS}
+    stream, reader = _open_reader(path)
+    meta: dict[str, str] = {}
+    attachments: dict[str, bytes] = {}
+    with stream:
+        try:
+            for _schema, channel, message in reader.iter_messages():
+                name = names.get(channel.topic)
+                if name is not None and name != "image":
+                    by_topic[name].append(json.loads(message.data))
+                elif name == "image":
+                    header = json.loads(message.data)
+                    header.pop("data", None)
+                    by_topic[name].append(header)
+        except (McapError, ValueError, EOFError, OSError) as exc:
+            # the damaged tail of a file that was never closed: keep what was read
+            if not by_topic["detections"] and not by_topic["image"]:
+                raise DatasetError(f"{path}: not a readable MCAP recording ({exc})") from None
+        try:
+            for record in reader.iter_metadata():
+                if record.name == "tagdock":
+                    meta = dict(record.metadata)
+            for record in reader.iter_attachments():
+                attachments[record.name] = bytes(record.data)
+        except (McapError, ValueError, EOFError, OSError):
+            pass  # no summary (an unclosed file): the camera comes from the status messages
+    return by_topic, meta, attachments
+
+
+def open_recording(path: str | Path) -> RecordingDataset:
+    """A recording as a Dataset; DatasetError names what is missing."""
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such recording")
+    by_topic, meta, attachments = _read_all(path)
+    camera_data: Any = None
+    if "camera" in meta:
+        camera_data = json.loads(meta["camera"])
+    elif "camera.json" in attachments:
+        camera_data = json.loads(attachments["camera.json"])
+    else:
+        for status in by_topic["status"]:
+            if status.get("camera_model"):
+                camera_data = status["camera_model"]
+                break
+    if camera_data is None:
+        raise DatasetError(f"{path}: recording has no camera model (metadata 'tagdock.camera')")
+    try:
+        camera = parse_camera(camera_data, f"{path}: camera")
+    except CameraError as exc:
+        raise DatasetError(str(exc)) from None
+    tags_data: Any = {"family": "tag36h11", "size": 0.15}
+    if "tags" in meta:
+        tags_data = json.loads(meta["tags"])
+    elif "tags.json" in attachments:
+        tags_data = json.loads(attachments["tags.json"])
+    spec = parse_tags_json(tags_data, f"{path}: tags")
+    map_gt = None
+    if "map_gt.json" in attachments:
+        try:
+            map_gt = loads_map(attachments["map_gt.json"], f"{path}: map_gt.json")
+        except MapError as exc:
+            raise DatasetError(str(exc)) from None
+
+    detections = sorted(by_topic["detections"], key=lambda d: (d["stamp"], d["frame"]))
+    images = sorted(by_topic["image"], key=lambda d: (d["stamp"], d["frame"]))
+    image_refs = [FrameRef(int(d["frame"]), float(d["stamp"]), path) for d in images]
+    covered = {(r.index, r.stamp) for r in image_refs}
+    complete = all((d["frame"], d["stamp"]) in covered for d in detections)
+    frames = image_refs if (complete and image_refs) else []
+    groundtruth = []
+    for g in sorted(by_topic["groundtruth"], key=lambda d: d["stamp"]):
+        p, q = g["pose"]["position"], g["pose"]["orientation"]
+        groundtruth.append(
+            (
+                float(g["stamp"]),
+                pose_to_transform(
+                    np.array([p["x"], p["y"], p["z"]]), np.array([q["x"], q["y"], q["z"], q["w"]])
+                ),
+            )
+        )
+    if not detections and not frames:
+        raise DatasetError(f"{path}: recording has neither detections nor images")
+    dataset = RecordingDataset(
+        path=path,
+        camera=camera,
+        spec=spec,
+        frames=frames,
+        groundtruth=groundtruth or None,
+        map_gt=map_gt,
+        detections=detections or None,
+        extra={
+            "poses": by_topic["pose"],
+            "status": by_topic["status"],
+            "attitude": by_topic["attitude"],
+            "depth": by_topic["depth"],
+            "metadata": meta,
+        },
+    )
+    dataset.image_frames = image_refs
+    return dataset
