@@ -213,6 +213,7 @@ class DatasetCamera(Camera):
         self._failures = 0
         self._clock: tuple[float, float] | None = None  # (wall, stamp) of the pacing origin
         self._gt: dict[float, np.ndarray] = {}
+        self._frames: Iterator[Any] | None = None
         self.skipped = 0
 
     def describe(self) -> str:
@@ -236,6 +237,7 @@ class DatasetCamera(Camera):
         self.spec = dataset.spec
         self.map_gt = dataset.map_gt
         self._gt = dataset.groundtruth_by_stamp()
+        self._frames = None
         self._clock = None
 
     def read(self) -> CameraFrame:
@@ -247,9 +249,14 @@ class DatasetCamera(Camera):
         ref = frames[self._position]
         if self.realtime:
             self._pace(ref.stamp)
+        if self._frames is None:
+            self._frames = self._dataset.iter_frames(self._position)
         try:
-            frame = next(self._dataset.iter_frames(self._position, self._position + 1))
+            frame = next(self._frames)
+        except StopIteration:
+            raise EndOfSource(f"{self.path}: end of dataset") from None
         except TagdockError as exc:
+            self._frames = None
             self._failures += 1
             if self._failures >= self.max_frame_failures:
                 log.warning("skipping frame %d after %d failures", ref.index, self._failures)
@@ -272,6 +279,7 @@ class DatasetCamera(Camera):
 
     def disconnect(self) -> None:
         self._dataset = None
+        self._frames = None
 
 
 class SimCamera(Camera):

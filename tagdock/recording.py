@@ -29,6 +29,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import struct
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -310,7 +311,11 @@ def _open_reader(path: Path):
         stream = path.open("rb")
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read recording ({exc.strerror})") from None
-    return stream, make_reader(stream)
+    try:
+        return stream, make_reader(stream)
+    except (McapError, struct.error, EOFError, ValueError) as exc:
+        stream.close()
+        raise DatasetError(f"{path}: not an MCAP recording ({exc})") from None
 
 
 def _iter_topic(path: Path, topic: str) -> Iterator[dict[str, Any]]:

@@ -1,0 +1,102 @@
+"""onboard.link: the agent's Zenoh session against a second real peer on loopback."""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import pytest
+import zenoh
+
+from onboard.link import AgentLink, LinkError, keys, zenoh_config
+from tagdock.messages import LinkState, StatusMsg, decode
+
+
+def free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def peer(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def wait_for(predicate, timeout: float = 5.0) -> bool:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return predicate()
+
+
+def test_keys_follow_the_contract():
+    k = keys("alpha")
+    assert k["pose"] == "tagdock/alpha/pose"
+    assert set(k) == {"detections", "pose", "status", "map", "image", "alive"}
+
+
+def test_config_turns_scouting_off_when_endpoints_are_given(tmp_path):
+    conf = zenoh_config(listen=["tcp/127.0.0.1:7999"])
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    assert json.loads(conf.get_json("mode")) == "peer"
+    with pytest.raises(LinkError, match="bogus"):
+        zenoh_config(connect=["bogus"])
+    bad = tmp_path / "z.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(LinkError, match=r"z\.json5"):
+        zenoh_config(config_file=bad)
+    good = tmp_path / "ok.json5"
+    good.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7998"] } }')
+    conf = zenoh_config(config_file=good, listen=["tcp/127.0.0.1:7997"])
+    assert json.loads(conf.get_json("mode")) == "client"  # the file's mode is kept
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7997"]
+
+
+@pytest.mark.timeout(60)
+def test_publish_subscribe_maps_and_liveliness_over_loopback():
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    with AgentLink(zenoh_config(listen=[endpoint]), "rov") as link:
+        other = peer(endpoint)
+        try:
+            statuses: list[bytes] = []
+            sub = other.declare_subscriber(
+                "tagdock/rov/status", lambda s: statuses.append(s.payload.to_bytes())
+            )
+            alive = []
+            live_sub = other.liveliness().declare_subscriber(
+                "tagdock/rov/alive", lambda s: alive.append(str(s.kind)), history=True
+            )
+            status = StatusMsg(
+                stamp=1.0,
+                fps=10.0,
+                latency_ms=3.0,
+                camera=LinkState(state="ok"),
+                mavlink=LinkState(state="off"),
+            )
+
+            def got_status() -> bool:
+                link.publish("status", status)
+                return bool(statuses)
+
+            assert wait_for(got_status)
+            assert decode(StatusMsg, statuses[0]).fps == 10.0
+            assert wait_for(lambda: bool(alive))
+            assert "PUT" in alive[0]
+
+            other.put("tagdock/rov/map", b"not json at all")
+            other.put("tagdock/rov/map", b'{"format": "tagdock-map"}')
+            assert wait_for(lambda: link.maps.qsize() >= 2)
+            assert link.pending_maps() == [b"not json at all", b'{"format": "tagdock-map"}']
+            assert link.pending_maps() == []
+            sub.undeclare()
+            live_sub.undeclare()
+        finally:
+            other.close()
