@@ -44,6 +44,8 @@ from tagdock.tagmap import TagMap
 MIN_DEPTH = 1e-3  # metres: corners closer to (or behind) the camera plane make a pose invalid
 PLANAR_DEG = 25.0  # tags whose normals are all this close may have a mirrored twin pose
 MORE_SEEDS = 4  # extra seeds tried when the best one leaves no agreeing majority
+FINAL_TOLERANCE = 1e-10  # LM stops when the cost falls by less than this (relative)
+SEED_TOLERANCE = 1e-6  # the same for the seeds that only look for other minima
 
 
 class Status(StrEnum):
@@ -176,6 +178,7 @@ class _Fit:
     map_T_camera: np.ndarray
     tag_rms: np.ndarray  # (n,) RMS corner distance per tag, px
     cost: float
+    tight: bool = False  # converged to the final tolerance (no need to refine again)
 
 
 class Localizer:
@@ -189,6 +192,7 @@ class Localizer:
         self.camera = camera
         self.config = config or LocalizerConfig()
         self._last_map_T_camera: np.ndarray | None = None
+        self._corner_cache: tuple[TagMap | None, dict[int, np.ndarray]] = (None, {})
 
     @property
     def last_map_T_camera(self) -> np.ndarray | None:
@@ -198,6 +202,7 @@ class Localizer:
     def reset(self) -> None:
         """Forget the previous fix (call on a map swap)."""
         self._last_map_T_camera = None
+        self._corner_cache = (None, {})
 
     def localize(
         self,
@@ -262,24 +267,37 @@ class Localizer:
                 continue
             tag = tag_map[det.id]
             scale = tag.size / det.size  # the map's size wins over the detector's guess
+            corners_map = self._corners_map(tag_map, det.id)
             twins = []
             for camera_T_tag in (det.camera_T_tag, det.camera_T_tag_alt):
-                scaled = camera_T_tag.copy()
-                scaled[:3, 3] *= scale
-                twins.append(tag.map_T_tag @ invert(scaled))
+                # map_T_camera = map_T_tag @ inv(camera_T_tag), translation scaled
+                tag_R_camera = camera_T_tag[:3, :3].T
+                tag_T_camera = make_transform(
+                    tag_R_camera, -scale * tag_R_camera @ camera_T_tag[:3, 3]
+                )
+                twins.append(tag.map_T_tag @ tag_T_camera)
             observations.append(
                 _Observation(
                     id=det.id,
                     detection=det,
                     corners_px=corners,
-                    corners_map=tag.corners_map(),
-                    centre_map=tag.map_T_tag[:3, 3].copy(),
-                    map_R_tag=tag.map_T_tag[:3, :3].copy(),
+                    corners_map=corners_map,
+                    centre_map=tag.map_T_tag[:3, 3],
+                    map_R_tag=tag.map_T_tag[:3, :3],
                     twins=(twins[0], twins[1]),
                     range=det.range * scale,
                 )
             )
         return observations, rejected
+
+    def _corners_map(self, tag_map: TagMap, tag_id: int) -> np.ndarray:
+        """``tag_map[tag_id].corners_map()``, cached for the map last used."""
+        if self._corner_cache[0] is not tag_map:
+            self._corner_cache = (tag_map, {})
+        cache = self._corner_cache[1]
+        if tag_id not in cache:
+            cache[tag_id] = tag_map[tag_id].corners_map()
+        return cache[tag_id]
 
     def _project(self, points_camera: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of points (N, 3) in the camera frame."""
@@ -372,16 +390,17 @@ class Localizer:
         self, candidates: list[np.ndarray], points_map: np.ndarray, pixels: np.ndarray
     ) -> np.ndarray:
         """Robust cost of each candidate pose over all tags (inf if a point is behind)."""
-        camera_T_maps = np.stack([invert(T) for T in candidates])
-        p_c = np.einsum("cij,nj->cni", camera_T_maps[:, :3, :3], points_map)
-        p_c += camera_T_maps[:, None, :3, 3]
+        stacked = np.stack(candidates)
+        R, t = stacked[:, :3, :3], stacked[:, :3, 3]
+        p_c = np.einsum("cji,cnj->cni", R, points_map[None] - t[:, None, :])  # R^T (p - t)
         valid = np.all(p_c[:, :, 2] >= MIN_DEPTH, axis=1)
         p_c[:, :, 2] = np.maximum(p_c[:, :, 2], MIN_DEPTH)
         px = self._project(p_c.reshape(-1, 3)).reshape(len(candidates), -1, 2)
-        scores = np.full(len(candidates), np.inf)
-        for i in np.flatnonzero(valid):
-            scores[i] = self._robust_cost(self._tag_rms(px[i] - pixels))
-        return scores
+        r2 = np.square(px - pixels).reshape(len(candidates), -1, 8).sum(axis=2)
+        tag_rms = np.sqrt(0.25 * r2)
+        c = self.config.outlier_px
+        per_tag = np.where(tag_rms <= c, tag_rms**2, 2 * c * tag_rms - c**2)
+        return np.where(valid, 4.0 * per_tag.sum(axis=1), np.inf)
 
     def _fit(
         self,
@@ -389,7 +408,7 @@ class Localizer:
         points_map: np.ndarray,
         pixels: np.ndarray,
         robust: bool,
-        tolerance: float = 1e-10,
+        tolerance: float = FINAL_TOLERANCE,
     ) -> _Fit | None:
         """Levenberg-Marquardt on the corner reprojection error, with per-tag Huber
         weights (iteratively reweighted) when ``robust``; stops when the cost falls by
@@ -417,10 +436,15 @@ class Localizer:
                 w = np.ones(len(r))
             H = J.T @ (J * w[:, None])
             g = J.T @ (w * r)
-            accepted = False
-            while lam < 1e8:
+            accepted = converged = False
+            for _attempt in range(8):
                 A = H + lam * np.diag(np.diag(H)) + 1e-12 * np.eye(6)
                 step = -np.linalg.solve(A, g)
+                # Decrease the quadratic model promises; too small means converged.
+                predicted = -2.0 * float(g @ step) - float(step @ H @ step)
+                if predicted <= tolerance * cost or np.linalg.norm(step) < 1e-9:
+                    converged = True
+                    break
                 T_new = T @ _exp(step)
                 new = self._residuals(T_new, points_map, pixels, jacobian=True)
                 if new is not None and cost_of(new[0]) <= cost:
@@ -432,9 +456,9 @@ class Localizer:
                     accepted = True
                     break
                 lam *= 10.0
-            if not accepted or np.linalg.norm(step) < 1e-9 or decrease <= tolerance * cost:
+            if converged or not accepted or decrease <= tolerance * cost:
                 break
-        return _Fit(T, self._tag_rms(r), cost)
+        return _Fit(T, self._tag_rms(r), cost, tolerance <= FINAL_TOLERANCE)
 
     def _pnp(
         self, observations: list[_Observation], rejected: dict[int, str], prior: np.ndarray | None
@@ -456,17 +480,20 @@ class Localizer:
         first = order[0]
         normals = np.stack([o.map_R_tag[:, 2] for o in observations])
         planar = bool(np.all(normals @ normals[0] > math.cos(math.radians(PLANAR_DEG))))
-        different = [
-            i
-            for i in order[1:]
-            if i != (first ^ 1)
-            and rotation_error(candidates[i], candidates[first]) > math.radians(3.0)
-        ]
-        seeds = [first, first ^ 1, *different[:1]] if planar else [first]
+
+        def different() -> list[int]:
+            return [
+                i
+                for i in order[1:]
+                if i != (first ^ 1)
+                and rotation_error(candidates[i], candidates[first]) > math.radians(3.0)
+            ]
+
+        seeds = [first, first ^ 1, *different()[:1]] if planar else [first]
         fits = self._fit_seeds(seeds, candidates, scores, points_map, pixels)
         if not fits or 2 * int(np.sum(fits[0].tag_rms <= cfg.outlier_px)) <= len(observations):
             # The best candidate may come from a misfit tag: try a few others.
-            extra = [i for i in different if i not in seeds][:MORE_SEEDS]
+            extra = [i for i in different() if i not in seeds][:MORE_SEEDS]
             fits += self._fit_seeds(extra, candidates, scores, points_map, pixels)
         if not fits:
             return _dropout(Method.PNP, Reason.OUTLIER, rejected)
@@ -506,7 +533,7 @@ class Localizer:
         for k, i in enumerate(seeds):
             if not np.isfinite(scores[i]):
                 continue
-            tolerance = 1e-10 if k == 0 else 1e-6
+            tolerance = FINAL_TOLERANCE if k == 0 else SEED_TOLERANCE
             fit = self._fit(candidates[i], points_map, pixels, robust=True, tolerance=tolerance)
             if fit is not None:
                 fits.append(fit)
@@ -536,7 +563,8 @@ class Localizer:
         inliers = chosen.tag_rms <= cfg.outlier_px
         T = chosen.map_T_camera
         tag_rms = chosen.tag_rms
-        for _ in range(3):
+        # A tight robust fit in which every tag agrees is already the least-squares fit.
+        for _ in range(0 if inliers.all() and chosen.tight else 3):
             if 2 * int(inliers.sum()) <= n:
                 break
             mask = np.repeat(inliers, 4)
