@@ -1,0 +1,170 @@
+"""Simulated tank: scenes with exact ground truth, camera paths, a renderer,
+dataset folders and a live frame source.
+
+- :func:`get_scene` / :data:`SCENES`: the built-in tanks (see :mod:`tagdock.sim.scenes`).
+- :func:`render`: one BGR image of a scene from a pose (:mod:`tagdock.sim.render`).
+- :func:`write_dataset`: a CONTRACT.md dataset folder with ground truth.
+- :class:`SimRig`: endless ``(stamp, image, map_T_camera)`` frames for the agent's
+  ``--source sim:SCENE``.
+
+Everything is deterministic for a given seed: frame ``i`` of a run is rendered
+with the generator ``default_rng([seed, i])``, whatever else is rendered.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagdock.camera import CameraModel
+from tagdock.errors import SimError
+from tagdock.sim.render import (
+    RenderOptions,
+    project_tag_corners,
+    ray_grid,
+    render,
+    tag_bits,
+    tag_texture,
+    visible_tags,
+)
+from tagdock.sim.scenes import DEFAULT_CAMERA, SCENES, Scene, camera_at, get_scene
+from tagdock.sim.trajectory import loop_progress
+
+__all__ = [
+    "DEFAULT_CAMERA",
+    "SCENES",
+    "RenderOptions",
+    "Scene",
+    "SimRig",
+    "camera_at",
+    "get_scene",
+    "project_tag_corners",
+    "render",
+    "tag_bits",
+    "tag_texture",
+    "visible_tags",
+    "write_dataset",
+]
+
+
+def _resolve_scene(scene: Scene | str) -> Scene:
+    return get_scene(scene) if isinstance(scene, str) else scene
+
+
+def frame_rng(seed: int, index: int) -> np.random.Generator:
+    """The generator that renders frame ``index`` of a run with ``seed``."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(index)])
+
+
+def write_dataset(
+    out: str | Path,
+    scene: Scene | str,
+    frames: int,
+    seed: int,
+    *,
+    width: int | None = None,
+    height: int | None = None,
+    jpeg_quality: int | None = None,
+    options: RenderOptions | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Render ``frames`` frames of ``scene`` along its path into the dataset
+    folder ``out`` (camera.json, frames.csv, images/, tags.json,
+    groundtruth.tum, map_gt.json; PNG images, or JPEG at ``jpeg_quality``).
+    ``out`` must not exist or be empty. Returns a summary: scene, frames, seed,
+    resolution, mean visible tags, seconds."""
+    from tagdock.dataset import DatasetWriter
+
+    scene = _resolve_scene(scene)
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+        raise SimError(f"frames must be a positive integer, got {frames!r}")
+    camera = camera_at(scene.camera, width, height)
+    options = options or RenderOptions()
+    if jpeg_quality is not None:
+        options = replace(options, jpeg_quality=None)  # the writer compresses once
+    poses = scene.trajectory(frames, seed)
+    writer = DatasetWriter(out, camera, scene.spec, jpeg_quality=jpeg_quality)
+    started = time.perf_counter()
+    visible = 0
+    iterator = enumerate(poses)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(
+            iterator,
+            total=frames,
+            desc=f"sim {scene.name}",
+            unit="frame",
+            file=sys.stderr,
+            leave=False,
+        )
+    for index, (stamp, map_T_camera) in iterator:
+        image = render(scene, camera, map_T_camera, frame_rng(seed, index), options)
+        writer.add(stamp, image, map_T_camera)
+        visible += len(visible_tags(scene, camera, map_T_camera))
+    writer.close(scene.tag_map)
+    seconds = time.perf_counter() - started
+    return {
+        "path": str(out),
+        "scene": scene.name,
+        "frames": frames,
+        "seed": seed,
+        "width": camera.width,
+        "height": camera.height,
+        "tags": len(scene.tag_map),
+        "mean_visible_tags": visible / frames,
+        "seconds": seconds,
+        "fps": frames / seconds if seconds > 0 else float("inf"),
+    }
+
+
+class SimRig:
+    """A live simulated camera on an ROV going back and forth along a scene's
+    path: iterate for ``(stamp, image, map_T_camera)`` forever. Stamps advance
+    by ``1 / fps`` from ``start_stamp``; the rig does not sleep (pacing is the
+    caller's). Rendering blocks for tens of milliseconds a frame."""
+
+    def __init__(
+        self,
+        scene: Scene | str,
+        seed: int = 0,
+        camera: CameraModel | None = None,
+        fps: float | None = None,
+        options: RenderOptions | None = None,
+        start_stamp: float = 0.0,
+    ) -> None:
+        self.scene = _resolve_scene(scene)
+        self.seed = seed
+        self.camera = camera or self.scene.camera
+        self.fps = float(fps or self.scene.fps)
+        if not self.fps > 0:
+            raise SimError(f"fps must be positive, got {fps!r}")
+        self.options = options or RenderOptions()
+        self.start_stamp = start_stamp
+        self.index = 0
+        self._pose = self.scene.path.sampler(seed)
+        ray_grid(self.camera)  # pay the one-off ray set-up now, not on the first frame
+
+    def pose(self, index: int) -> tuple[float, np.ndarray]:
+        """``(stamp, map_T_camera)`` of frame ``index``."""
+        s = loop_progress(index, self.scene.loop_frames)
+        return self.start_stamp + index / self.fps, self._pose(s)
+
+    def read(self) -> tuple[float, np.ndarray, np.ndarray]:
+        """The next frame: ``(stamp, image, map_T_camera)``."""
+        stamp, map_T_camera = self.pose(self.index)
+        image = render(
+            self.scene, self.camera, map_T_camera, frame_rng(self.seed, self.index), self.options
+        )
+        self.index += 1
+        return stamp, image, map_T_camera
+
+    def __iter__(self) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
+        while True:
+            yield self.read()
