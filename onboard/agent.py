@@ -527,6 +527,8 @@ def open_agent(settings: Settings, keep_timings: bool = False) -> Iterator[Agent
             from tagdock.recording import RecordingWriter
 
             recorder = stack.enter_context(RecordingWriter(settings.record))
+        if settings.wait_subscriber > 0 and not link.wait_for_subscribers(settings.wait_subscriber):
+            log.warning("no subscriber after %.1f s; starting anyway", settings.wait_subscriber)
         grabber = stack.enter_context(
             FrameGrabber(
                 camera, settings.stall_timeout, settings.reopen_min_s, settings.reopen_max_s

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import queue
+import time
 from pathlib import Path
 
 import zenoh
@@ -99,6 +100,20 @@ class AgentLink:
 
     def publish_image(self, jpeg: bytes) -> None:
         self._publishers["image"].put(jpeg)
+
+    def has_subscribers(self, name: str = "pose") -> bool:
+        """Whether anyone subscribes to ``tagdock/VEHICLE/<name>`` right now."""
+        status = self._publishers[name].matching_status
+        return bool(getattr(status, "matching", status))
+
+    def wait_for_subscribers(self, timeout: float, name: str = "pose") -> bool:
+        """Block up to ``timeout`` seconds until ``name`` has a subscriber."""
+        end = time.monotonic() + timeout
+        while not self.has_subscribers(name):
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.02)
+        return True
 
     def pending_maps(self) -> list[bytes]:
         """Map payloads received since the last call, oldest first."""

@@ -48,6 +48,7 @@ class Settings(BaseModel):
     tag_family: str = "tag36h11"
     sim_seed: int = 0
     sim_fps: float = Field(10.0, gt=0)
+    wait_subscriber: float = Field(0.0, ge=0)
     stall_timeout: float = Field(5.0, gt=0)
     reopen_min_s: float = Field(0.5, gt=0)
     reopen_max_s: float = Field(10.0, gt=0)
@@ -181,6 +182,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--tags", metavar="tags.json", help="tag spec of a live source")
     g.add_argument("--tag-size", type=float, help="tag edge (m) for a live source without --tags")
     g.add_argument("--tag-family", help="tag family for a live source without --tags")
+    g.add_argument(
+        "--wait-subscriber",
+        type=float,
+        metavar="S",
+        help="wait up to S seconds for a subscriber of tagdock/VEHICLE/pose before reading the "
+        "source (so a replay is not published to nobody)",
+    )
     g.add_argument("--sim-seed", type=int, help="seed of a sim:SCENE source")
     g.add_argument("--sim-fps", type=float, help="frame rate of a sim:SCENE source")
     g.add_argument(
