@@ -253,6 +253,13 @@ class Store:
             self._query("SELECT COUNT(*) FROM detections WHERE vehicle = ?", (vehicle,))[0][0]
         )
 
+    def detection_count_with_tags(self, vehicle: str) -> int:
+        """Frames of ``vehicle`` in which at least one tag was detected."""
+        rows = self._query(
+            "SELECT COUNT(*) FROM detections WHERE vehicle = ? AND tags > 0", (vehicle,)
+        )
+        return int(rows[0][0])
+
     def poses(self, vehicle: str) -> list[PoseMsg]:
         rows = self._query("SELECT payload FROM poses WHERE vehicle = ? ORDER BY id", (vehicle,))
         return [PoseMsg.model_validate_json(r[0]) for r in rows]

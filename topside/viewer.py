@@ -358,9 +358,8 @@ class Viewer:
         previous: np.ndarray | None = None
         for pose in poses:
             kind = pose_kind(pose)
-            if kind is None:
-                if pose.status == "fix":
-                    previous = None
+            if kind is None:  # a dropout without a pose: the line breaks (bridged in red)
+                previous = None
                 continue
             p = np.array(pose.position)
             if previous is not None:

@@ -1,0 +1,143 @@
+"""The topside's Zenoh link with real sessions on loopback (tcp/127.0.0.1, no
+multicast scouting): several vehicles, garbage, liveliness, maps out."""
+
+from __future__ import annotations
+
+import json
+import threading
+
+import pytest
+from test_server import VehiclePeer, _observation, wait_for
+
+from tagdock.messages import DetectionsMsg, PoseMsg, encode
+from topside.link import LinkError, TopsideLink, split_key, zenoh_config
+from topside.server import free_port
+from topside.settings import TopsideSettings
+
+
+class Collect:
+    """A LinkHandler that keeps what it gets; ``boom`` makes pose handling fail."""
+
+    def __init__(self) -> None:
+        self.got: list[tuple[str, str, object]] = []
+        self.lock = threading.Lock()
+        self.boom = False
+
+    def _add(self, kind, vehicle, value):
+        with self.lock:
+            self.got.append((kind, vehicle, value))
+
+    def on_detections(self, vehicle, msg):
+        self._add("detections", vehicle, msg)
+
+    def on_pose(self, vehicle, msg):
+        if self.boom:
+            raise RuntimeError("handler bug")
+        self._add("pose", vehicle, msg)
+
+    def on_status(self, vehicle, msg):
+        self._add("status", vehicle, msg)
+
+    def on_image(self, vehicle, jpeg):
+        self._add("image", vehicle, jpeg)
+
+    def on_alive(self, vehicle, alive):
+        self._add("alive", vehicle, alive)
+
+    def of(self, kind):
+        with self.lock:
+            return [(v, x) for k, v, x in self.got if k == kind]
+
+
+@pytest.fixture
+def link():
+    settings = TopsideSettings(listen=(f"tcp/127.0.0.1:{free_port()}",), viewer=False)
+    handler = Collect()
+    with TopsideLink(settings, handler) as lk:
+        yield lk, handler
+
+
+def test_messages_from_several_vehicles_reach_the_handler(link):
+    lk, h = link
+    rov, auv = VehiclePeer(lk.settings.listen[0], "rov"), VehiclePeer(lk.settings.listen[0], "auv")
+    try:
+        rov.alive()
+        auv.alive()
+        wait_for(lambda: len(h.of("alive")) == 2, what="two liveliness tokens")
+        assert lk.stats.alive == {"rov": True, "auv": True}
+        wait_for(lambda: lk.peers(), what="a peer")
+        rov.put("pose", encode(PoseMsg(stamp=1.0, frame=1, status="dropout", reason="no_map")))
+        auv.put("detections", encode(DetectionsMsg(stamp=2.0, frame=4, tags=[_observation(3)])))
+        rov.status(map_version=3)
+        rov.put("image", b"\xff\xd8\xff\xe0fakejpeg")
+        wait_for(
+            lambda: h.of("pose") and h.of("detections") and h.of("status") and h.of("image"),
+            what="one of each",
+        )
+        assert h.of("pose")[0][0] == "rov" and h.of("pose")[0][1].reason == "no_map"
+        ((vehicle, det),) = h.of("detections")
+        assert vehicle == "auv" and det.tags[0].id == 3
+        assert h.of("status")[0][1].map_version == 3
+        assert lk.stats.received == {"detections": 1, "pose": 1, "status": 1, "image": 1}
+        auv.token.undeclare()
+        wait_for(lambda: ("auv", False) in h.of("alive"), what="auv gone")
+        assert lk.stats.alive["auv"] is False
+    finally:
+        rov.close()
+        auv.close()
+
+
+def test_garbage_and_handler_errors_are_counted_never_raised(link):
+    lk, h = link
+    peer = VehiclePeer(lk.settings.listen[0])
+    try:
+        wait_for(lambda: lk.peers(), what="a peer")
+        for payload in (b"", b"\xff\xfe", b"null", b'{"stamp": 1}', b'{"stamp": Infinity}'):
+            peer.put("pose", payload)
+        peer.put("status", b'{"fps": -1}')
+        peer.put("image", b"PNG")
+        wait_for(lambda: lk.stats.garbage == 7, what="7 garbage payloads")
+        assert "pose" in (lk.stats.last_garbage or "") or "image" in lk.stats.last_garbage
+        h.boom = True
+        peer.put("pose", encode(PoseMsg(stamp=1.0, frame=1, status="dropout", reason="no_tags")))
+        wait_for(lambda: lk.stats.handler_errors == 1, what="a handler error")
+        h.boom = False
+        peer.put("pose", encode(PoseMsg(stamp=2.0, frame=2, status="dropout", reason="no_tags")))
+        wait_for(lambda: h.of("pose"), what="the link still working")
+        assert h.of("pose")[0][1].frame == 2
+    finally:
+        peer.close()
+
+
+def test_maps_go_out_on_the_vehicle_key(link):
+    lk, _ = link
+    peer = VehiclePeer(lk.settings.listen[0], "rov")
+    try:
+        wait_for(lambda: lk.peers(), what="a peer")
+        body = json.dumps({"format": "tagdock-map", "version": 1, "tags": []}).encode()
+        # the subscriber's declaration may still be propagating: resend until it arrives
+        wait_for(lambda: lk.publish_map("rov", body) or peer.maps, what="the map")
+        assert peer.maps[0]["format"] == "tagdock-map"
+        lk.publish_map("auv", body)  # nobody listens: no error
+    finally:
+        peer.close()
+    lk.close()
+    with pytest.raises(LinkError, match="closed"):
+        lk.publish_map("rov", b"{}")
+
+
+def test_keys_and_config(tmp_path):
+    assert split_key("tagdock/rov/pose") == ("rov", "pose")
+    assert split_key("tagdock//pose") is None
+    assert split_key("other/rov/pose") is None
+    assert split_key("tagdock/rov/pose/x") is None
+    conf = zenoh_config(
+        TopsideSettings(listen=("tcp/127.0.0.1:7447",), connect=("tcp/127.0.0.1:7448",))
+    )
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(conf.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7448"]
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ this is not json5 ")
+    with pytest.raises(LinkError, match="zenoh config"):
+        zenoh_config(TopsideSettings(zenoh_config=bad))
