@@ -1,9 +1,19 @@
 """AprilTag detection and per-tag pose.
 
 Corners are reported in CONTRACT order (top-left, top-right, bottom-right,
-bottom-left of the tag as printed upright, i.e. the reference images). OpenCV's
-APRILTAG dictionaries are rotated 180 degrees from the reference images, so
-OpenCV's corner 0 is the reference bottom-right corner: we roll by two.
+bottom-left of the tag as printed upright, i.e. the reference images), in
+OpenCV pixel coordinates (the centre of the top-left pixel is (0, 0)).
+OpenCV's APRILTAG dictionaries are rotated 180 degrees from the reference
+images, so OpenCV's corner 0 is the reference bottom-right corner: we roll by
+two (pinned by tests on the AprilTag 3 library's corners in real photos).
+
+Pipeline (:class:`Detector`): ``cv2.aruco`` finds quads and ids on a
+decimated image, without corner refinement; quads it could not read there are
+decoded again at full resolution (:func:`decode_quads`); every quad's corners
+are then refined at full resolution by fitting its four outer edges
+(:func:`refine_edges`): median errors of a few hundredths of a pixel on exact
+synthetic tags, about 0.09 px on the simulated tank, where cv2.aruco's own
+refinements are off by 0.3-0.8 px and biased inward on blurred tags.
 
 Per tag, ``solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` gives ``camera_T_tag``
 and its ambiguous twin, each with its reprojection error.
@@ -19,7 +29,6 @@ import numpy as np
 
 from tagdock.camera import CameraModel
 from tagdock.errors import DetectionError
-from tagdock.geometry import rvec_tvec_to_transform
 from tagdock.tagmap import DEFAULT_FAMILY, tag_object_points
 
 DICTIONARIES = {
@@ -47,22 +56,75 @@ class TagSpec:
             raise DetectionError(f"tag size must be positive, got {self.size!r}")
         if self.border_bits not in (1, 2):
             raise DetectionError(f"border_bits must be 1 or 2, got {self.border_bits!r}")
+        for tag_id, size in self.sizes.items():
+            if not (isinstance(size, int | float) and math.isfinite(size) and size > 0):
+                raise DetectionError(f"size of tag {tag_id} must be positive, got {size!r}")
 
     def size_of(self, tag_id: int) -> float:
         return self.sizes.get(tag_id, self.size)
 
 
+REFINE_MODES = ("edge", "subpix", "none")
+# cv2.aruco's quads run along the centres of the outermost dark pixels: about
+# 0.45 pixel (of the image they were found in) inside the true edge (measured
+# on exact synthetic tags); the edge fit starts from quads moved out by this.
+QUAD_SHRINK_PX = 0.45
+# at most this many undecoded quads per frame are re-read at full resolution
+MAX_UNREAD_QUADS = 200
+
+
 @dataclass(frozen=True)
 class DetectorConfig:
     """Gates and options. A tag failing a gate is dropped, and counted in
-    :attr:`FrameDetections.rejected` with the gate's name."""
+    :attr:`FrameDetections.rejected` with the gate's name.
+
+    ``refine`` picks the corner refinement: ``"edge"`` (the full-resolution
+    edge fit of :func:`refine_edges`, the default), ``"subpix"``
+    (``cv2.cornerSubPix``, as cv2.aruco's CORNER_REFINE_SUBPIX) or ``"none"``
+    (the quad corners as found, moved out by :data:`QUAD_SHRINK_PX`).
+    ``decimate`` shrinks the image by that factor for the quad search only
+    (decoding and refinement use the full image); 0, the default, picks
+    ``max(1, min(width / 640, height / 360))``: the quad search always sees
+    about 640 x 360 pixels of the same field of view, so the smallest tag found
+    is the same angular size at any resolution (about 20 px at 1280 x 720).
+    ``threshold_window`` is the adaptive-threshold window (odd, pixels of the
+    decimated image). ``decode_rejected`` decodes the quads cv2.aruco could
+    not read in the small image again at full resolution (keeps small tags
+    when decimating).
+    """
 
     max_range: float = 20.0
     max_off_axis_deg: float = 80.0
     min_side_px: float = 10.0
     max_reprojection_px: float = 2.0
-    refine: str = "edge"  # "edge" (our full-resolution edge fit), "subpix", "none"
-    decimate: float = 1.0  # quad detection on an image scaled by 1/decimate
+    refine: str = "edge"
+    decimate: float = 0.0
+    threshold_window: int = 5
+    decode_rejected: bool = True
+    edge_profiles: int = 16
+    edge_iterations: int = 3
+
+    def __post_init__(self) -> None:
+        if self.refine not in REFINE_MODES:
+            raise DetectionError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
+        if not (self.decimate == 0.0 or 1.0 <= self.decimate <= 8.0):
+            raise DetectionError(f"decimate must be 0 (auto) or in [1, 8], got {self.decimate!r}")
+        if self.threshold_window < 3 or self.threshold_window % 2 == 0:
+            raise DetectionError(
+                f"threshold_window must be odd and >= 3, got {self.threshold_window!r}"
+            )
+        if self.edge_profiles < 4 or self.edge_iterations < 1:
+            raise DetectionError("edge_profiles must be >= 4 and edge_iterations >= 1")
+        for name in ("max_range", "max_off_axis_deg", "min_side_px", "max_reprojection_px"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and value >= 0 and not math.isnan(value)):
+                raise DetectionError(f"{name} must be a non-negative number, got {value!r}")
+
+    def decimation(self, width: int, height: int) -> float:
+        """The decimation used for a ``width`` x ``height`` image."""
+        if self.decimate:
+            return float(self.decimate)
+        return max(1.0, min(width / 640.0, height / 360.0))
 
 
 @dataclass(frozen=True)
@@ -126,7 +188,7 @@ def tag_pose_ippe(
     )
     if n == 0:
         raise DetectionError("IPPE found no pose for a tag")
-    poses = [rvec_tvec_to_transform(r, t) for r, t in zip(rvecs, tvecs, strict=True)]
+    poses = [_transform(r, t) for r, t in zip(rvecs, tvecs, strict=True)]
     errors = [float(e) for e in np.asarray(errs).reshape(-1)]
     if n == 1:
         poses.append(poses[0])
@@ -135,8 +197,23 @@ def tag_pose_ippe(
     return poses[order[0]], poses[order[1]], errors[order[0]], errors[order[1]]
 
 
+def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """``camera_T_object`` from OpenCV's (rvec, tvec) (cv2.Rodrigues: fast for one pose)."""
+    out = np.eye(4)
+    out[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+    out[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
+    return out
+
+
 class Detector:
-    """AprilTag detector for one camera and tag spec. Not thread-safe; cheap to build."""
+    """AprilTag detector for one camera and tag spec. Not thread-safe; cheap to build.
+
+    Pipeline: quads and ids from ``cv2.aruco`` on an image decimated by
+    ``config.decimate`` (no corner refinement there), the quads cv2.aruco could
+    not decode re-read at full resolution, then the corners refined at full
+    resolution (:func:`refine_edges` by default), then per-tag IPPE poses and
+    the gates.
+    """
 
     def __init__(
         self, camera: CameraModel, spec: TagSpec, config: DetectorConfig | None = None
@@ -144,28 +221,96 @@ class Detector:
         self.camera = camera
         self.spec = spec
         self.config = config or DetectorConfig()
-        params = cv2.aruco.DetectorParameters()
-        params.markerBorderBits = spec.border_bits
-        if self.config.refine == "subpix":
-            params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        else:
+        self._dictionary = cv2.aruco.getPredefinedDictionary(DICTIONARIES[spec.family])
+        self._aruco: cv2.aruco.ArucoDetector | None = None
+        self._aruco_shape: tuple[int, int] = (0, 0)
+        self._lens: LensTable | None = None
+
+    def _aruco_for(self, shape: tuple[int, int], decimate: float) -> cv2.aruco.ArucoDetector:
+        """The cv2.aruco detector for a (decimated) image shape, rebuilt when it changes."""
+        if self._aruco is None or self._aruco_shape != shape:
+            c = self.config
+            params = cv2.aruco.DetectorParameters()
+            params.markerBorderBits = self.spec.border_bits
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-        dictionary = cv2.aruco.getPredefinedDictionary(DICTIONARIES[spec.family])
-        self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
+            params.adaptiveThreshWinSizeMin = c.threshold_window
+            params.adaptiveThreshWinSizeMax = c.threshold_window
+            params.adaptiveThreshWinSizeStep = 10
+            # smallest quad searched: a little under min_side_px (at most 10 px) at
+            # full resolution, so that larger min_side_px values are counted by the gate
+            min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
+            params.minMarkerPerimeterRate = min(0.5, min_perimeter / max(shape))
+            self._aruco = cv2.aruco.ArucoDetector(self._dictionary, params)
+            self._aruco_shape = shape
+        return self._aruco
 
     def detect(self, image: np.ndarray) -> FrameDetections:
         """Detect tags in a grey or BGR uint8 image. Never raises for a frame
-        that merely has no tags; raises DetectionError for a non-image."""
+        that merely has no tags or garbage content; raises DetectionError for a
+        non-image."""
         grey = to_grey(image)
-        corners_cv, ids, _ = self._aruco.detectMarkers(grey)
-        tags: list[TagDetection] = []
         rejected: dict[str, int] = {}
-        if ids is None:
-            return FrameDetections(tags, rejected)
-        for quad, tag_id in zip(corners_cv, ids.reshape(-1), strict=True):
-            corners = np.roll(quad.reshape(4, 2).astype(np.float64), -2, axis=0)
+        ids, quads = self._find_quads(grey)
+        if len(ids) == 0:
+            return FrameDetections([], rejected)
+        c = self.config
+        decimate = c.decimation(grey.shape[1], grey.shape[0])
+        quads = offset_quads(quads, QUAD_SHRINK_PX * decimate)
+        unread = np.flatnonzero(ids < 0)
+        second: np.ndarray = unread[:0]
+        if len(unread):
+            # quads cv2.aruco found but could not read in the decimated image:
+            # read them at full resolution; those that look like a tag but do
+            # not decode get a second try on refined corners
+            found, rotation, plausible = decode_quads(
+                grey, quads[unread], self._dictionary, self.spec.border_bits
+            )
+            ids[unread] = found
+            for i, r in zip(unread[found >= 0], rotation[found >= 0], strict=True):
+                quads[i] = np.roll(quads[i], r - 2, axis=0)
+            second = unread[(found < 0) & plausible]
+            keep = (ids >= 0) | np.isin(np.arange(len(ids)), second)
+            ids, quads = ids[keep], quads[keep]
+            second = np.flatnonzero(ids < 0)
+        if c.refine == "edge":
+            quads, ok = refine_edges(
+                grey,
+                quads,
+                self._modules,
+                self.spec.border_bits,
+                self._lens_table(),
+                profiles=c.edge_profiles,
+                iterations=c.edge_iterations,
+                initial_error_px=0.5 * decimate + 0.5,
+            )
+        elif c.refine == "subpix":
+            quads, ok = _refine_subpix(grey, quads)
+        else:
+            ok = np.all(np.isfinite(quads), axis=(1, 2))
+        if len(second):
+            probe = quads[second]
+            if c.refine != "edge":
+                probe = refine_edges(
+                    grey,
+                    probe,
+                    self._modules,
+                    self.spec.border_bits,
+                    self._lens_table(),
+                    iterations=2,
+                )[0]
+            found, rotation, _ = decode_quads(grey, probe, self._dictionary, self.spec.border_bits)
+            ids[second] = found
+            for i, r in zip(second, rotation, strict=True):
+                quads[i] = np.roll(quads[i], r - 2, axis=0)
+        tags: list[TagDetection] = []
+        for tag_id, corners, good in zip(ids, quads, ok, strict=True):
+            if tag_id < 0:
+                continue
+            if not good:
+                rejected["edge_fit"] = rejected.get("edge_fit", 0) + 1
+                continue
             detection = self._measure(int(tag_id), corners)
-            gate = self._gate(detection)
+            gate = "pose" if detection is None else self._gate(detection)
             if gate:
                 rejected[gate] = rejected.get(gate, 0) + 1
             else:
@@ -173,10 +318,63 @@ class Detector:
         tags.sort(key=lambda d: d.id)
         return FrameDetections(tags, rejected)
 
-    def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection:
+    def _lens_table(self) -> LensTable | None:
+        """The undistortion table of a distorted camera (built on first use, ~20 ms)."""
+        cam = self.camera
+        if self._lens is None and (cam.is_distorted or cam.model == "fisheye"):
+            self._lens = LensTable(cam)
+        return self._lens
+
+    @property
+    def _modules(self) -> int:
+        return int(self._dictionary.markerSize) + 2 * self.spec.border_bits
+
+    def _find_quads(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ids (K,) and full-resolution quads (K, 4, 2): decoded ones in CONTRACT
+        order, then (id -1) the plausible quads cv2.aruco could not read, in
+        image-clockwise order."""
+        c = self.config
+        height, width = grey.shape
+        decimate = c.decimation(width, height)
+        if decimate > 1.0:
+            size = (max(1, round(width / decimate)), max(1, round(height / decimate)))
+            small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+        else:
+            small = grey
+        scale = np.array([width / small.shape[1], height / small.shape[0]])
+        corners_cv, ids_cv, rejected_cv = self._aruco_for(small.shape, decimate).detectMarkers(
+            small
+        )
+        if ids_cv is None or len(corners_cv) == 0:
+            quads = np.zeros((0, 4, 2))
+            ids = np.zeros(0, dtype=int)
+        else:
+            quads = np.array([q.reshape(4, 2) for q in corners_cv], dtype=np.float64)
+            quads = quads[:, [2, 3, 0, 1]]  # OpenCV's APRILTAG corner 0 is the reference BR
+            ids = ids_cv.reshape(-1).astype(int)
+        quads = (quads + 0.5) * scale - 0.5
+        if c.decode_rejected and len(rejected_cv) > 0:
+            more = np.array([q.reshape(4, 2) for q in rejected_cv], dtype=np.float64)
+            more = _clockwise((more + 0.5) * scale - 0.5)
+            side = np.linalg.norm(more - more[:, _PREV], axis=2).min(axis=1)
+            keep = side >= 0.8 * c.min_side_px
+            if len(quads):
+                dist = np.linalg.norm(more.mean(axis=1)[:, None] - quads.mean(axis=1)[None], axis=2)
+                keep &= dist.min(axis=1) > 0.25 * side
+            more = more[keep][:MAX_UNREAD_QUADS]
+            ids = np.concatenate([ids, np.full(len(more), -1)])
+            quads = np.concatenate([quads, more])
+        return ids, quads
+
+    def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
         size = self.spec.size_of(tag_id)
-        best, alt, err, err_alt = tag_pose_ippe(corners, size, self.camera)
-        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        try:
+            best, alt, err, err_alt = tag_pose_ippe(corners, size, self.camera)
+        except (DetectionError, cv2.error):
+            return None
+        if not (np.all(np.isfinite(best)) and math.isfinite(err)):
+            return None
+        side = float(np.mean(np.linalg.norm(corners - corners[_PREV], axis=1)))
         return TagDetection(tag_id, corners, size, best, alt, err, err_alt, side)
 
     def _gate(self, d: TagDetection) -> str | None:
@@ -190,6 +388,325 @@ class Detector:
         if d.off_axis_deg > c.max_off_axis_deg:
             return "max_off_axis_deg"
         return None
+
+
+def _clockwise(quads: np.ndarray) -> np.ndarray:
+    """Quads (K, 4, 2) with corners in image-clockwise order (a tag seen from the front)."""
+    x, y = quads[..., 0], quads[..., 1]
+    area = np.sum(x * np.roll(y, -1, axis=1) - np.roll(x, -1, axis=1) * y, axis=1)
+    out = quads.copy()
+    out[area < 0] = out[area < 0][:, ::-1]
+    return out
+
+
+def _refine_subpix(grey: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.cornerSubPix on every corner (cv2.aruco's CORNER_REFINE_SUBPIX settings)."""
+    if len(quads) == 0:
+        return quads, np.zeros(0, dtype=bool)
+    pts = quads.reshape(-1, 1, 2).astype(np.float32)
+    criteria = (cv2.TERM_CRITERIA_MAX_ITER | cv2.TERM_CRITERIA_EPS, 30, 0.1)
+    inside = (
+        (pts[:, 0, 0] >= 4)
+        & (pts[:, 0, 1] >= 4)
+        & (pts[:, 0, 0] < grey.shape[1] - 4)
+        & (pts[:, 0, 1] < grey.shape[0] - 4)
+    )
+    if np.any(inside):
+        sub = pts[inside].copy()
+        cv2.cornerSubPix(grey, sub, (3, 3), (-1, -1), criteria)
+        pts[inside] = sub
+    out = pts.reshape(-1, 4, 2).astype(np.float64)
+    return out, np.all(np.isfinite(out), axis=(1, 2))
+
+
+def decode_quads(
+    grey: np.ndarray, quads: np.ndarray, dictionary: cv2.aruco.Dictionary, border_bits: int = 1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Read the bits inside image-clockwise quads (K, 4, 2) at full resolution.
+
+    Returns ``ids`` (K,) (-1 where nothing decodes), ``rotations`` (K,)
+    (``np.roll(quad, rotation, axis=0)`` is the quad in cv2.aruco's corner
+    order) and ``plausible`` (K,): a dark border inside a lighter ring, i.e.
+    worth another try on better corners.
+    Each cell is the mean of 3x3 samples in its middle; the threshold is midway
+    between the border cells (black) and a ring of samples just outside the tag
+    (its white margin).
+    """
+    k = len(quads)
+    ids = np.full(k, -1, dtype=int)
+    rotations = np.zeros(k, dtype=int)
+    plausible = np.zeros(k, dtype=bool)
+    if k == 0:
+        return ids, rotations, plausible
+    bits = int(dictionary.markerSize)
+    cells = bits + 2 * border_bits
+    grid = np.arange(-1, cells + 1) + 0.5  # cell centres incl. the outer ring, cell units
+    sub = np.array([-0.25, 0.0, 0.25])
+    u = np.broadcast_to(
+        grid[None, :, None, None] + sub[None, None, None, :], (cells + 2,) * 2 + (3, 3)
+    )
+    v = np.broadcast_to(
+        grid[:, None, None, None] + sub[None, None, :, None], (cells + 2,) * 2 + (3, 3)
+    )
+    uv1 = np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # (3, P)
+    src = np.array([[0, 0], [cells, 0], [cells, cells], [0, cells]], dtype=np.float64)
+    homographies = np.stack([_homography(src, q) for q in quads])  # (K, 3, 3)
+    xyw = homographies @ uv1  # (K, 3, P)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (xyw[:, 0] / xyw[:, 2]).astype(np.float32)
+        y = (xyw[:, 1] / xyw[:, 2]).astype(np.float32)
+    x = np.nan_to_num(x, nan=-1e4, posinf=-1e4, neginf=-1e4)
+    y = np.nan_to_num(y, nan=-1e4, posinf=-1e4, neginf=-1e4)
+    samples = cv2.remap(grey, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    values = samples.reshape(k, cells + 2, cells + 2, 9).astype(np.float32).mean(axis=3)
+    ring = np.ones((cells + 2, cells + 2), dtype=bool)
+    ring[1:-1, 1:-1] = False
+    border = np.zeros((cells + 2, cells + 2), dtype=bool)
+    border[1:-1, 1:-1] = True
+    border[1 + border_bits : -1 - border_bits, 1 + border_bits : -1 - border_bits] = False
+    white = np.median(values[:, ring], axis=1)
+    black = np.median(values[:, border], axis=1)
+    threshold = 0.5 * (white + black)
+    contrast_ok = white - black > 8.0
+    inner = slice(1 + border_bits, 1 + border_bits + bits)
+    for i in np.flatnonzero(contrast_ok):
+        cell_bits = values[i] > threshold[i]
+        bright_border = np.mean(cell_bits[border])
+        plausible[i] = bright_border <= 0.35
+        if bright_border > 0.2:
+            continue
+        only_bits = cell_bits[inner, inner].astype(np.uint8)
+        found, idx, rotation = dictionary.identify(only_bits, 0.6)
+        if found:
+            ids[i] = int(idx)
+            rotations[i] = int(rotation)
+    return ids, rotations, plausible
+
+
+def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The 3x3 homography mapping 4 points ``src`` to ``dst`` (identity-safe)."""
+    try:
+        return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    except cv2.error:
+        return np.full((3, 3), np.nan)
+
+
+_NEXT = np.array([1, 2, 3, 0])
+_PREV = np.array([3, 0, 1, 2])
+
+
+class LensTable:
+    """Fast undistortion for the edge fit: ideal normalized coordinates
+    tabulated every ``step`` pixels over the image and interpolated
+    bilinearly; lens models are smooth, so the error is about a thousandth of
+    a pixel. ``distort`` is the exact model (numpy for
+    the pinhole radial-tangential model, OpenCV for fisheye)."""
+
+    def __init__(self, camera: CameraModel, step: int = 4) -> None:
+        self.camera = camera
+        self.step = step
+        nx = math.ceil((camera.width - 1) / step) + 2
+        ny = math.ceil((camera.height - 1) / step) + 2
+        gx, gy = np.meshgrid(np.arange(nx) * step, np.arange(ny) * step)
+        grid = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float64)
+        self._table = camera.undistort_pixels(grid).reshape(ny, nx, 2)
+        d = np.zeros(8)
+        d[: len(camera.distortion)] = camera.distortion
+        self._coefficients = d
+
+    def undistort(self, pixels: np.ndarray) -> np.ndarray:
+        """Normalized coordinates (N, 2) of pixels (N, 2) (bilinear in float64:
+        cv2.remap would quantize the position to 1/32 of a table cell)."""
+        p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2) / self.step
+        ny, nx = self._table.shape[:2]
+        x = np.clip(p[:, 0], 0.0, nx - 1.000001)
+        y = np.clip(p[:, 1], 0.0, ny - 1.000001)
+        ix, iy = x.astype(np.intp), y.astype(np.intp)
+        fx, fy = (x - ix)[:, None], (y - iy)[:, None]
+        t = self._table
+        top = t[iy, ix] * (1 - fx) + t[iy, ix + 1] * fx
+        bottom = t[iy + 1, ix] * (1 - fx) + t[iy + 1, ix + 1] * fx
+        return top * (1 - fy) + bottom * fy
+
+    def distort(self, normalized: np.ndarray) -> np.ndarray:
+        """Pixels (N, 2) of normalized coordinates (N, 2)."""
+        cam = self.camera
+        if cam.model != "pinhole":
+            return cam.distort_normalized(normalized)
+        k1, k2, p1, p2, k3, k4, k5, k6 = self._coefficients
+        x, y = normalized[..., 0], normalized[..., 1]
+        r2 = x * x + y * y
+        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy], axis=-1)
+
+
+def refine_edges(
+    grey: np.ndarray,
+    quads: np.ndarray,
+    modules: int = 8,
+    border_bits: int = 1,
+    camera: CameraModel | LensTable | None = None,
+    *,
+    profiles: int = 16,
+    samples: int = 12,
+    iterations: int = 3,
+    initial_error_px: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel corners from a fit of the four outer edges of each tag.
+
+    ``quads`` (K, 4, 2) are approximate corners in image-clockwise order;
+    ``modules`` is the tag's width in modules (8 for tag36h11 with a one-module
+    border) and ``border_bits`` the black border's width in modules. For each
+    side, ``profiles`` short intensity profiles across the edge (``samples``
+    bilinear samples each, one ``cv2.remap`` for all tags) locate the
+    black-to-white transition where the profile crosses halfway between its
+    end levels. For a straight edge, any symmetric blur and a window centred
+    on the edge this is exact, so the windows are re-centred on the fit,
+    ``iterations`` times; the levels are local, which keeps it unbiased in
+    haze. Each side is a weighted total-least-squares line (in undistorted
+    normalized coordinates when ``camera`` has distortion, since only there
+    are edges straight; pass a :class:`LensTable` to reuse its table);
+    corners are the intersections of adjacent lines.
+
+    Returns the refined quads (K, 4, 2) and ``ok`` (K,): False where a side had
+    too few usable profiles (occlusion, image border, no contrast) or the fit
+    moved a corner implausibly far; those rows keep their input corners.
+    """
+    quads = np.asarray(quads, dtype=np.float64).reshape(-1, 4, 2)
+    k = len(quads)
+    if k == 0:
+        return quads.copy(), np.zeros(0, dtype=bool)
+    lens = camera
+    if isinstance(camera, CameraModel):
+        distorted = camera.is_distorted or camera.model == "fisheye"
+        lens = LensTable(camera) if distorted else None
+    height, width = grey.shape
+    scale = 0.5 * (lens.camera.fx + lens.camera.fy) if lens is not None else 1.0
+    ok = np.all(np.isfinite(quads), axis=(1, 2))
+    corners = np.where(ok[:, None, None], quads, 0.0)
+    # each side's profile centres run along the current line: in pixels, or in
+    # (scaled) normalized coordinates with distortion
+    line_corners = (
+        corners if lens is None else lens.undistort(corners.reshape(-1, 2)).reshape(k, 4, 2) * scale
+    )
+    along = (np.arange(profiles) + 0.5) / profiles
+    steps = ((np.arange(samples) + 0.5) / samples * 2.0 - 1.0).astype(np.float32)
+    spacing = float(steps[1] - steps[0])
+    end = max(1, samples // 4)
+    n_sides = 4 * k
+    rows = np.arange(n_sides * profiles)
+    min_points = max(3, profiles // 4)
+    for iteration in range(iterations):
+        side = (corners[:, _NEXT] - corners).reshape(n_sides, 2)
+        length = np.maximum(np.hypot(side[:, 0], side[:, 1]), 1e-9)  # (S,)
+        normal = np.stack([side[:, 1], -side[:, 0]], axis=1) / length[:, None]  # outward
+        module = length / modules
+        half = np.clip(0.6 * module, 1.0, 8.0)
+        if iteration == 0:
+            half = np.clip(np.maximum(half, initial_error_px + 0.5), 1.0, np.maximum(module, 1.0))
+        margin = np.minimum(np.maximum(half + 1.5, 0.08 * length), 0.35 * length) / length
+        t = margin[:, None] + (1.0 - 2.0 * margin[:, None]) * along  # (S, P)
+        start = line_corners.reshape(n_sides, 2)
+        stop = line_corners[:, _NEXT].reshape(n_sides, 2)
+        centres = start[:, None] + (stop - start)[:, None] * t[..., None]  # (S, P, 2)
+        if lens is not None:
+            centres = lens.distort(centres / scale)
+        step = normal * half[:, None]  # (S, 2)
+        mx = (centres[..., 0:1] + step[:, None, 0:1] * steps).astype(np.float32)
+        my = (centres[..., 1:2] + step[:, None, 1:2] * steps).astype(np.float32)
+        reach = np.abs(step).max(axis=1)[:, None] + 0.01
+        inside = (
+            (centres[..., 0] >= reach)
+            & (centres[..., 1] >= reach)
+            & (centres[..., 0] <= width - 1 - reach)
+            & (centres[..., 1] <= height - 1 - reach)
+        ).ravel()
+        prof = cv2.remap(
+            grey,
+            mx.reshape(-1, samples),
+            my.reshape(-1, samples),
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        ).astype(np.float32)
+        dark = prof[:, :end].mean(axis=1)
+        contrast = prof[:, -end:].mean(axis=1) - dark
+        level = dark + 0.5 * contrast
+        idx = np.clip((prof < level[:, None]).sum(axis=1), 1, samples - 1)
+        lo = prof[rows, idx - 1]
+        hi = prof[rows, idx]
+        frac = np.clip((level - lo) / np.where(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        offset = (steps[idx - 1] + frac * spacing).reshape(n_sides, profiles) * half[:, None]
+        contrast = contrast.reshape(n_sides, profiles)
+        floor = 0.3 * np.maximum(contrast, 0.0).reshape(k, -1).mean(axis=1)
+        usable = (
+            inside.reshape(n_sides, profiles)
+            & (contrast > np.maximum(3.0, np.repeat(floor, 4))[:, None])
+            & (np.abs(offset) < 0.85 * half[:, None])
+        )
+        edge = centres + normal[:, None] * offset[..., None]  # (S, P, 2) pixels
+        if lens is not None:
+            edge = lens.undistort(edge.reshape(-1, 2)).reshape(edge.shape) * scale
+        lines = _fit_lines(edge, np.where(usable, contrast, 0.0)).reshape(k, 4, 3)
+        enough = np.all(usable.sum(axis=1).reshape(k, 4) >= min_points, axis=1)
+        new_line = _intersect(lines)  # (K, 4, 2)
+        finite = np.all(np.isfinite(new_line), axis=(1, 2))
+        new_line = np.where(finite[:, None, None], new_line, line_corners)
+        new_corners = lens.distort(new_line / scale) if lens is not None else new_line
+        moved = np.abs(new_corners - quads).max(axis=(1, 2))
+        limit = np.maximum(2.0 * initial_error_px + 1.0, 0.2 * length.reshape(k, 4).mean(axis=1))
+        ok &= enough & finite & (moved < limit)
+        corners = np.where(ok[:, None, None], new_corners, corners)
+        line_corners = np.where(ok[:, None, None], new_line, line_corners)
+    return np.where(ok[:, None, None], corners, quads), ok
+
+
+def _fit_lines(points: np.ndarray, weight: np.ndarray) -> np.ndarray:
+    """Weighted total-least-squares lines ``(nx, ny, c)``, ``n.p = c``, of
+    points (S, P, 2) (S, 3); a second pass drops points more than three RMS
+    residuals (and 0.05) off the first line."""
+    x, y = points[..., 0], points[..., 1]
+    w = weight
+    for rerun in range(2):
+        total = np.maximum(w.sum(axis=1), 1e-12)
+        mx = (w * x).sum(axis=1) / total
+        my = (w * y).sum(axis=1) / total
+        dx = x - mx[:, None]
+        dy = y - my[:, None]
+        wdx = w * dx
+        cxx = (wdx * dx).sum(axis=1)
+        cxy = (wdx * dy).sum(axis=1)
+        cyy = (w * dy * dy).sum(axis=1)
+        theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # direction of the line
+        nx, ny = -np.sin(theta), np.cos(theta)
+        if rerun:
+            break
+        residual = dx * nx[:, None] + dy * ny[:, None]
+        rms = np.sqrt((w * residual * residual).sum(axis=1) / total)
+        w = np.where(np.abs(residual) <= 3.0 * rms[:, None] + 0.05, w, 0.0)
+    return np.stack([nx, ny, nx * mx + ny * my], axis=1)
+
+
+def _intersect(lines: np.ndarray) -> np.ndarray:
+    """Corner j (K, 4, 2) as the intersection of side j-1 and side j (NaN if parallel)."""
+    prev = lines[:, _PREV]
+    a1, b1, c1 = prev[..., 0], prev[..., 1], prev[..., 2]
+    a2, b2, c2 = lines[..., 0], lines[..., 1], lines[..., 2]
+    det = a1 * b2 - a2 * b1
+    det = np.where(np.abs(det) < 1e-6, np.nan, det)
+    return np.stack([(c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det], axis=2)
+
+
+def offset_quads(quads: np.ndarray, distance: float) -> np.ndarray:
+    """Image-clockwise quads (K, 4, 2) with every side moved ``distance``
+    pixels outward (negative: inward), corners re-intersected."""
+    side = quads[:, _NEXT] - quads
+    length = np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-12)
+    n = np.stack([side[..., 1], -side[..., 0]], axis=2) / length[..., None]
+    c = np.einsum("ksi,ksi->ks", n, quads) + distance
+    out = _intersect(np.concatenate([n, c[..., None]], axis=2))
+    return np.where(np.isfinite(out), out, quads)
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:
