@@ -38,7 +38,13 @@ from scipy.spatial.transform import Rotation
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
 from tagdock.errors import LocalizationError
-from tagdock.geometry import invert, make_transform, rotation_error
+from tagdock.geometry import (
+    invert,
+    make_transform,
+    rotation_error,
+    rvec_tvec_to_transform,
+    transform_to_rvec_tvec,
+)
 from tagdock.tagmap import TagMap
 
 MIN_DEPTH = 1e-3  # metres: corners closer to (or behind) the camera plane make a pose invalid
@@ -46,6 +52,7 @@ PLANAR_DEG = 25.0  # tags whose normals are all this close may have a mirrored t
 MORE_SEEDS = 4  # extra seeds tried when the best one leaves no agreeing majority
 FINAL_TOLERANCE = 1e-10  # LM stops when the cost falls by less than this (relative)
 SEED_TOLERANCE = 1e-6  # the same for the seeds that only look for other minima
+LM_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-12)
 
 
 class Status(StrEnum):
@@ -90,6 +97,9 @@ class LocalizerConfig:
     their RMS errors have a ratio above ``ambiguity_ratio``; solutions whose
     rotations differ by less than ``twin_merge_deg`` count as one. A previous pose
     resolves an ambiguity only if the chosen twin is within ``prior_max_deg`` of it.
+    A prior also overrides a solution that is clear by the numbers above but whose
+    gap is below ``prior_override_gap`` (in ``sigma_px**2``) when only the other twin
+    agrees with the prior: corners biased by blur can make the wrong twin fit better.
     """
 
     sigma_px: float = 0.15
@@ -98,6 +108,7 @@ class LocalizerConfig:
     ambiguity_ratio: float = 0.5
     twin_merge_deg: float = 2.0
     prior_max_deg: float = 30.0
+    prior_override_gap: float = 100.0
     inflate_covariance: bool = True
     max_iterations: int = 30
     trilateration_min_tags: int = 4
@@ -110,6 +121,7 @@ class LocalizerConfig:
             "ambiguity_gap",
             "twin_merge_deg",
             "prior_max_deg",
+            "prior_override_gap",
             "trilateration_rotation_sigma",
         ):
             value = getattr(self, name)
@@ -380,11 +392,11 @@ class Localizer:
         return rms
 
     def _robust_cost(self, tag_rms: np.ndarray) -> float:
-        """Sum over tags of 4 * huber(rms): the squared error of agreeing tags, and
-        only linear growth for the others."""
-        c = self.config.outlier_px
-        per_tag = np.where(tag_rms <= c, tag_rms**2, 2 * c * tag_rms - c**2)
-        return float(4.0 * per_tag.sum())
+        """Sum over tags of a Cauchy loss of the tag's RMS corner error, scale
+        ``outlier_px``: the squared error (4 rms^2) for agreeing tags, only
+        logarithmic growth for the others, so one far-off tag cannot drag the pose."""
+        c2 = self.config.outlier_px**2
+        return float(4.0 * c2 * np.sum(np.log1p(tag_rms**2 / c2)))
 
     def _score_candidates(
         self, candidates: list[np.ndarray], points_map: np.ndarray, pixels: np.ndarray
@@ -397,10 +409,9 @@ class Localizer:
         p_c[:, :, 2] = np.maximum(p_c[:, :, 2], MIN_DEPTH)
         px = self._project(p_c.reshape(-1, 3)).reshape(len(candidates), -1, 2)
         r2 = np.square(px - pixels).reshape(len(candidates), -1, 8).sum(axis=2)
-        tag_rms = np.sqrt(0.25 * r2)
-        c = self.config.outlier_px
-        per_tag = np.where(tag_rms <= c, tag_rms**2, 2 * c * tag_rms - c**2)
-        return np.where(valid, 4.0 * per_tag.sum(axis=1), np.inf)
+        c2 = self.config.outlier_px**2
+        cost = 4.0 * c2 * np.log1p(0.25 * r2 / c2).sum(axis=1)
+        return np.where(valid, cost, np.inf)
 
     def _fit(
         self,
@@ -410,7 +421,7 @@ class Localizer:
         robust: bool,
         tolerance: float = FINAL_TOLERANCE,
     ) -> _Fit | None:
-        """Levenberg-Marquardt on the corner reprojection error, with per-tag Huber
+        """Levenberg-Marquardt on the corner reprojection error, with per-tag Cauchy
         weights (iteratively reweighted) when ``robust``; stops when the cost falls by
         less than ``tolerance`` (relative) or the step is below 1e-9."""
         cfg = self.config
@@ -431,7 +442,7 @@ class Localizer:
         for _ in range(cfg.max_iterations):
             if robust:
                 rms = self._tag_rms(r)
-                w = np.repeat(np.where(rms <= c, 1.0, c / np.maximum(rms, 1e-12)), 8)
+                w = np.repeat(1.0 / (1.0 + (rms / c) ** 2), 8)
             else:
                 w = np.ones(len(r))
             H = J.T @ (J * w[:, None])
@@ -510,14 +521,20 @@ class Localizer:
         if 2 * int(np.sum(chosen.tag_rms <= cfg.outlier_px)) <= len(observations):
             outliers = _outliers(observations, chosen.tag_rms, chosen.tag_rms > cfg.outlier_px)
             return _dropout(Method.PNP, Reason.OUTLIER, {**rejected, **outliers})
-        if len(minima) > 1 and self._ambiguous(minima[0], minima[1]):
-            if prior is None:
+        if len(minima) > 1:
+            gap = self._gap(minima[0], minima[1])
+            ambiguous = gap < cfg.ambiguity_gap or self._ratio(minima[0], minima[1]) > (
+                cfg.ambiguity_ratio
+            )
+            if prior is not None and (ambiguous or gap < cfg.prior_override_gap):
+                errors = [rotation_error(m.map_T_camera, prior) for m in minima[:2]]
+                k = int(np.argmin(errors))
+                if errors[k] <= math.radians(cfg.prior_max_deg):
+                    chosen, used_prior = minima[k], k == 1 or ambiguous
+                elif ambiguous:
+                    return _dropout(Method.PNP, Reason.AMBIGUOUS, rejected)
+            elif ambiguous:
                 return _dropout(Method.PNP, Reason.AMBIGUOUS, rejected)
-            errors = [rotation_error(m.map_T_camera, prior) for m in minima[:2]]
-            k = int(np.argmin(errors))
-            if errors[k] > math.radians(cfg.prior_max_deg):
-                return _dropout(Method.PNP, Reason.AMBIGUOUS, rejected)
-            chosen, used_prior = minima[k], True
 
         return self._finish(observations, rejected, points_map, pixels, chosen, used_prior)
 
@@ -533,20 +550,46 @@ class Localizer:
         for k, i in enumerate(seeds):
             if not np.isfinite(scores[i]):
                 continue
-            tolerance = FINAL_TOLERANCE if k == 0 else SEED_TOLERANCE
-            fit = self._fit(candidates[i], points_map, pixels, robust=True, tolerance=tolerance)
+            fit = self._fit_fast(candidates[i], points_map, pixels)
+            if fit is None:
+                tolerance = FINAL_TOLERANCE if k == 0 else SEED_TOLERANCE
+                fit = self._fit(candidates[i], points_map, pixels, robust=True, tolerance=tolerance)
             if fit is not None:
                 fits.append(fit)
         return fits
 
-    def _ambiguous(self, best: _Fit, other: _Fit) -> bool:
+    def _fit_fast(
+        self, map_T_camera: np.ndarray, points_map: np.ndarray, pixels: np.ndarray
+    ) -> _Fit | None:
+        """OpenCV's Levenberg-Marquardt (C++, radial-tangential model) on all corners;
+        None for a fisheye lens or when some tag disagrees (then the robust fit runs)."""
+        if self.camera.model != "pinhole":
+            return None
+        rvec, tvec = transform_to_rvec_tvec(invert(map_T_camera))
+        rvec, tvec = cv2.solvePnPRefineLM(
+            points_map, pixels, self.camera.K, self.camera.dist, rvec, tvec, LM_CRITERIA
+        )
+        refined = invert(rvec_tvec_to_transform(rvec, tvec))
+        tag_rms = self._tag_errors(refined, points_map, pixels)
+        if not np.all(tag_rms <= self.config.outlier_px):
+            return None
+        return _Fit(refined, tag_rms, float(4.0 * np.sum(tag_rms**2)), tight=True)
+
+    def _gap(self, best: _Fit, other: _Fit) -> float:
+        """How much worse ``other`` explains the tags that agree with ``best``: the
+        difference of squared errors in units of ``sigma_px**2``."""
         cfg = self.config
         inliers = best.tag_rms <= cfg.outlier_px
         sse_best = float(4.0 * np.sum(best.tag_rms[inliers] ** 2))
         sse_other = float(4.0 * np.sum(other.tag_rms[inliers] ** 2))
-        if sse_other - sse_best < cfg.ambiguity_gap * cfg.sigma_px**2:
-            return True
-        return math.sqrt(sse_best / max(sse_other, 1e-300)) > cfg.ambiguity_ratio
+        return (sse_other - sse_best) / cfg.sigma_px**2
+
+    def _ratio(self, best: _Fit, other: _Fit) -> float:
+        """RMS error ratio (best / other, 0..1) over the tags that agree with ``best``."""
+        inliers = best.tag_rms <= self.config.outlier_px
+        sse_best = float(np.sum(best.tag_rms[inliers] ** 2))
+        sse_other = float(np.sum(other.tag_rms[inliers] ** 2))
+        return math.sqrt(sse_best / max(sse_other, 1e-300))
 
     def _finish(
         self,

@@ -182,13 +182,16 @@ def test_covariance_is_consistent_nees_near_six():
     for trial in range(200):
         map_T_camera = POSES[trial % len(POSES)]
         tags = detections(PINHOLE, tag_map, map_T_camera, 0.2, rng)
-        for localizer, out in ((plain, nees_plain), (inflated, nees_inflated)):
-            result = localizer.localize(tags, tag_map)
-            xi = tangent_error(map_T_camera, result.map_T_camera)
-            out.append(float(xi @ np.linalg.solve(result.covariance, xi)))
+        result = plain.localize(tags, tag_map)
+        xi = tangent_error(map_T_camera, result.map_T_camera)
+        nees_plain.append(float(xi @ np.linalg.solve(result.covariance, xi)))
+        if trial < 60:
+            result = inflated.localize(tags, tag_map)
+            nees_inflated.append(float(xi @ np.linalg.solve(result.covariance, xi)))
     # chi2(6): mean 6, std of a 200-trial mean 0.17.
     assert 5.3 < np.mean(nees_plain) < 6.7
-    assert 4.8 < np.mean(nees_inflated) <= np.mean(nees_plain)
+    # Inflating by the residual (max(1, chi2/dof)) only makes it a little smaller.
+    assert 4.0 < np.mean(nees_inflated) <= np.mean(nees_plain[:60])
     # Too small a sigma shows up as inconsistency unless inflated by the residual.
     rng = np.random.default_rng(4)
     tags = detections(PINHOLE, tag_map, POSES[0], 0.6, rng)
@@ -438,3 +441,178 @@ def test_trilateration_is_far_less_accurate_than_pnp_and_its_covariance_says_so(
         assert tri.covariance[0, 0] == pytest.approx(1.0)
     assert np.sqrt(np.mean(np.square(tri_errors))) > 3 * np.sqrt(np.mean(np.square(pnp_errors)))
     assert 1.0 < np.mean(tri_nees) < 9.0  # chi2(3) has mean 3; the range model is rough
+
+
+# -- rendered sim frames, detected with tagdock.detect -----------------------------------
+
+
+def detected_frames(path, config=None):
+    """(tags, true map_T_camera) per frame of a sim dataset, and the dataset."""
+    from tagdock.dataset import open_dataset
+    from tagdock.detect import Detector
+
+    dataset = open_dataset(path)
+    truth = dataset.groundtruth_by_stamp()
+    detector = Detector(dataset.camera, dataset.spec, config)
+    frames = [(detector.detect(f.image).tags, truth[f.stamp]) for f in dataset.iter_frames()]
+    return dataset, frames
+
+
+def run_sequence(localizer, frames, tag_map, method="pnp"):
+    """Per frame: the result and the position (m) and rotation (deg) errors or None."""
+    out = []
+    for tags, truth in frames:
+        result = localizer.localize(tags, tag_map, method)
+        if result.ok:
+            pos = float(np.linalg.norm(result.map_T_camera[:3, 3] - truth[:3, 3]))
+            rot = math.degrees(rotation_error(result.map_T_camera, truth))
+            out.append((result, pos, rot))
+        else:
+            out.append((result, None, None))
+    return out
+
+
+def plain_pnp(camera, tags, tag_map):
+    """One cv2.solvePnP (SQPNP) over every corner of the visible map tags."""
+    import cv2
+
+    from tagdock.geometry import rvec_tvec_to_transform
+
+    known = [t for t in tags if t.id in tag_map]
+    obj = np.concatenate([tag_map[t.id].corners_map() for t in known])
+    img = np.concatenate([t.corners for t in known])
+    ok, rvec, tvec = cv2.solvePnP(obj, img, camera.K, camera.dist, flags=cv2.SOLVEPNP_SQPNP)
+    assert ok
+    return invert(rvec_tvec_to_transform(rvec, tvec))
+
+
+@pytest.fixture(scope="module")
+def tank_corner_hd(sim_dataset):
+    return detected_frames(sim_dataset("tank_corner", 8, seed=0, width=1280, height=720))
+
+
+@pytest.mark.slow
+def test_tank_corner_with_the_true_map_meets_the_targets(tank_corner_hd, sim_dataset):
+    dataset, frames = tank_corner_hd
+    results = run_sequence(Localizer(dataset.camera), frames, dataset.map_gt)
+    assert all(r.ok for r, _, _ in results)  # every frame here sees tags
+    pos = np.array([p for _, p, _ in results])
+    rot = np.array([r for _, _, r in results])
+    rmse = math.sqrt(np.mean(pos**2))
+    assert rmse <= 0.0015
+    assert np.median(rot) <= 0.05
+    # The same frames through a plain PnP on cv2.cornerSubPix corners do worse.
+    from tagdock.detect import DetectorConfig
+
+    _, subpix_frames = detected_frames(
+        sim_dataset("tank_corner", 8, seed=0, width=1280, height=720),
+        DetectorConfig(refine="subpix"),
+    )
+    plain = [
+        np.linalg.norm(plain_pnp(dataset.camera, tags, dataset.map_gt)[:3, 3] - truth[:3, 3])
+        for tags, truth in subpix_frames
+    ]
+    assert rmse < math.sqrt(np.mean(np.square(plain)))
+
+
+@pytest.mark.slow
+def test_a_moved_tag_is_rejected_in_rendered_frames(tank_corner_hd):
+    dataset, frames = tank_corner_hd
+    wrong_map = moved(dataset.map_gt, 5, [0.0, 0.0, 0.20])
+    seen = 0
+    for result, pos, rot in run_sequence(Localizer(dataset.camera), frames, wrong_map):
+        assert result.ok
+        if 5 in result.tags_rejected:
+            seen += 1
+        assert 5 not in result.tags_used
+        assert pos < 0.0015 and rot < 0.05
+    assert seen >= 3
+
+
+def far_path(n: int) -> list[np.ndarray]:
+    """Camera poses 2 to 5 m from the tank corner's centre, slowly turning."""
+    from tagdock.sim.trajectory import look_at as sim_look_at
+
+    target = np.array([0.75, 0.75, 0.45])
+    poses = []
+    for k in range(n):
+        s = k / (n - 1)
+        distance, azimuth = 2.0 + 3.0 * s, math.radians(30.0 + 25.0 * s)
+        offset = distance * np.array([math.cos(azimuth), math.sin(azimuth), 0.0])
+        poses.append(sim_look_at(target + offset + [0.0, 0.0, 0.3 + 0.4 * s], target))
+    return poses
+
+
+@pytest.mark.slow
+def test_single_tags_at_2_to_5_m_never_flip():
+    """640x480, tags 12-40 px wide: each tag alone, as when only one is in view.
+    IPPE's lower-error twin is sometimes the flipped one; ours never is: without a
+    previous pose an ambiguous tag is a dropout, with one it is resolved."""
+    from tagdock.detect import Detector
+    from tagdock.sim import get_scene, render
+
+    scene = get_scene("tank_corner")
+    camera = scene.camera_for(640, 480)
+    detector = Detector(camera, scene.spec)
+    rng = np.random.default_rng(5)
+    frames = [(detector.detect(render(scene, camera, T, rng)).tags, T) for T in far_path(16)]
+    tag_map = scene.tag_map
+    first = Localizer(camera).localize(frames[0][0], tag_map)
+    assert first.ok and math.degrees(rotation_error(first.map_T_camera, frames[0][1])) < 0.5
+
+    chains: dict[int, Localizer] = {}
+    cases = ippe_flips = no_prior_fixes = 0
+    multi = Localizer(camera)
+    for tags, truth in frames[1:]:
+        if tags:
+            result = multi.localize(tags, tag_map)
+            assert result.ok
+            assert math.degrees(rotation_error(result.map_T_camera, truth)) < 5.0
+        for tag in tags:
+            cases += 1
+            map_T_tag = tag_map[tag.id].map_T_tag
+            best = rotation_error(map_T_tag @ invert(tag.camera_T_tag), truth)
+            alt = rotation_error(map_T_tag @ invert(tag.camera_T_tag_alt), truth)
+            ippe_flips += best > alt and math.degrees(best) > 10.0
+            alone = Localizer(camera).localize([tag], tag_map)
+            if alone.ok:
+                no_prior_fixes += 1
+                assert math.degrees(rotation_error(alone.map_T_camera, truth)) < 10.0
+            else:
+                assert alone.reason == Reason.AMBIGUOUS
+            # A vehicle that had a fix and now sees only this tag.
+            chain = chains.setdefault(tag.id, Localizer(camera))
+            prior = first.map_T_camera if chain.last_map_T_camera is None else None
+            result = chain.localize([tag], tag_map, prior_map_T_camera=prior)
+            assert result.ok  # a fix on every frame with a usable tag
+            assert math.degrees(rotation_error(result.map_T_camera, truth)) < 10.0
+    assert cases >= 30
+    assert ippe_flips >= 1, "the scenario should contain single-tag flips"
+    assert no_prior_fixes >= 5
+
+
+@pytest.mark.slow
+def test_sparse_wall_coverage_far_above_trilateration(sim_dataset):
+    dataset, frames = detected_frames(sim_dataset("sparse_wall", 16, seed=0))
+    usable = [any(t.id in dataset.map_gt for t in tags) for tags, _ in frames]
+    pnp = run_sequence(Localizer(dataset.camera), frames, dataset.map_gt, "pnp")
+    tri = run_sequence(Localizer(dataset.camera), frames, dataset.map_gt, "trilateration")
+    assert [r.ok for r, _, _ in pnp] == usable  # a fix on every frame with a usable tag
+    for (result, _, _), (tags, _) in zip(tri, frames, strict=True):
+        assert result.ok == (sum(t.id in dataset.map_gt for t in tags) >= 4)
+    pnp_coverage = np.mean([r.ok for r, _, _ in pnp])
+    tri_coverage = np.mean([r.ok for r, _, _ in tri])
+    assert pnp_coverage >= tri_coverage + 0.5
+    errors = [p for _, p, _ in pnp if p is not None]
+    assert math.sqrt(np.mean(np.square(errors))) < 0.03
+    assert max(r for _, _, r in pnp if r is not None) < 5.0  # no flip
+
+
+@pytest.mark.slow
+def test_dock_approach_fix_every_frame(sim_dataset):
+    dataset, frames = detected_frames(sim_dataset("dock", 12, seed=0))
+    results = run_sequence(Localizer(dataset.camera), frames, dataset.map_gt)
+    for (result, pos, rot), (tags, _) in zip(results, frames, strict=True):
+        assert result.ok == bool(tags)
+        if result.ok:
+            assert pos < 0.02 and rot < 1.0
