@@ -1,0 +1,214 @@
+"""Zenoh security with real sessions on loopback: the example configs in
+docs/zenoh/ (TLS, user/password authentication, an access-control list under
+which only the topside may put maps) are loaded as written; only the endpoint
+port and the certificate and credential paths are replaced for the test.
+
+Certificates are generated at test time with the ``openssl`` command.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import queue
+import shutil
+import socket
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "zenoh"
+MAP_KEY = "tagdock/rov/map"
+POSE_KEY = "tagdock/rov/pose"
+ARRIVES_S = 5.0  # a sample that should arrive does so well within this
+NOTHING_S = 1.0  # how long we wait to say a sample did not arrive
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory) -> dict[str, Path]:
+    """A throwaway CA and a router certificate for 127.0.0.1 / localhost."""
+    if shutil.which("openssl") is None:
+        pytest.skip("the openssl command is not installed")
+    d = tmp_path_factory.mktemp("certs")
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+
+    def run(*args: str) -> None:
+        subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
+
+    run("req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
+        "-subj", "/CN=tagdock-test-ca")  # fmt: skip
+    run("req", *ec, "-keyout", "router.key", "-out", "router.csr", "-subj", "/CN=localhost")
+    (d / "ext.cnf").write_text(
+        "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+        "extendedKeyUsage=serverAuth,clientAuth\n"
+    )
+    run("x509", "-req", "-in", "router.csr", "-CA", "ca.pem", "-CAkey", "ca.key",
+        "-CAcreateserial", "-out", "router.pem", "-days", "2", "-extfile", "ext.cnf")  # fmt: skip
+    # A second CA that signed nothing we use: a client trusting only it must fail.
+    run("req", "-x509", *ec, "-keyout", "other.key", "-out", "other.pem", "-days", "2",
+        "-subj", "/CN=unrelated-ca")  # fmt: skip
+    return {name: d / f"{name}" for name in ("ca.pem", "router.key", "router.pem", "other.pem")}
+
+
+def _set(conf: zenoh.Config, key: str, value: object) -> None:
+    conf.insert_json5(key, json.dumps(value))
+
+
+def _router_config(port: int, certs: dict[str, Path], acl: bool = True) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(DOCS / "router.json5"))
+    _set(conf, "listen/endpoints", [f"tls/127.0.0.1:{port}"])
+    _set(conf, "transport/link/tls/root_ca_certificate", str(certs["ca.pem"]))
+    _set(conf, "transport/link/tls/listen_private_key", str(certs["router.key"]))
+    _set(conf, "transport/link/tls/listen_certificate", str(certs["router.pem"]))
+    _set(conf, "transport/auth/usrpwd/dictionary_file", str(DOCS / "credentials.txt"))
+    if not acl:
+        _set(conf, "access_control/enabled", False)
+    return conf
+
+
+def _client_config(
+    name: str,
+    port: int,
+    certs: dict[str, Path],
+    endpoint: str | None = None,
+    ca: str = "ca.pem",
+    credentials: tuple[str | None, str | None] | None = None,
+) -> zenoh.Config:
+    conf = zenoh.Config.from_file(str(DOCS / f"{name}.json5"))
+    _set(conf, "connect/endpoints", [endpoint or f"tls/127.0.0.1:{port}"])
+    _set(conf, "transport/link/tls/root_ca_certificate", str(certs[ca]))
+    if credentials is not None:
+        _set(conf, "transport/auth/usrpwd", {"user": credentials[0], "password": credentials[1]})
+    return conf
+
+
+class Net:
+    """One router from docs/zenoh/router.json5 and the sessions a test opens on it."""
+
+    def __init__(self, stack: contextlib.ExitStack, certs: dict[str, Path], acl: bool) -> None:
+        self.stack = stack
+        self.certs = certs
+        self.port = _free_port()
+        self.router = stack.enter_context(zenoh.open(_router_config(self.port, certs, acl)))
+
+    def session(self, name: str, **kw) -> zenoh.Session:
+        conf = _client_config(name, self.port, self.certs, **kw)
+        return self.stack.enter_context(zenoh.open(conf))
+
+    def subscribe(self, session: zenoh.Session, key: str) -> queue.Queue[bytes]:
+        inbox: queue.Queue[bytes] = queue.Queue()
+        sub = session.declare_subscriber(key, lambda s: inbox.put(s.payload.to_bytes()))
+        self.stack.callback(sub.undeclare)
+        return inbox
+
+
+@pytest.fixture
+def net(certs) -> Iterator:
+    """``net(acl=True)`` → a running router with the docs' config."""
+    with contextlib.ExitStack() as stack:
+        yield lambda acl=True: Net(stack, certs, acl)
+
+
+def _arrives(inbox: queue.Queue[bytes], session: zenoh.Session, key: str, payload: bytes) -> bool:
+    """Put ``payload`` until it shows up (declarations propagate asynchronously)."""
+    for _ in range(int(ARRIVES_S / 0.25)):
+        session.put(key, payload)
+        try:
+            while inbox.get(timeout=0.25) != payload:
+                pass
+            return True
+        except queue.Empty:
+            continue
+    return False
+
+
+def _received_within(inbox: queue.Queue[bytes], seconds: float) -> list[bytes]:
+    out = []
+    with contextlib.suppress(queue.Empty):
+        while True:
+            out.append(inbox.get(timeout=seconds))
+    return out
+
+
+def test_example_configs_parse():
+    for path in sorted(DOCS.glob("*.json5")):
+        zenoh.Config.from_file(str(path))
+    names = {p.name for p in DOCS.glob("*.json5")}
+    assert names >= {"router.json5", "topside.json5", "agent.json5"}
+
+
+def test_topside_map_reaches_vehicle_and_telemetry_reaches_topside(net):
+    n = net()
+    vehicle = n.session("agent")
+    topside = n.session("topside")
+    maps = n.subscribe(vehicle, MAP_KEY)
+    poses = n.subscribe(topside, POSE_KEY)
+    assert _arrives(maps, topside, MAP_KEY, b'{"map": 1}')
+    assert _arrives(poses, vehicle, POSE_KEY, b'{"pose": 1}')
+
+
+def test_vehicle_credentials_cannot_put_a_map(net):
+    n = net()
+    vehicle = n.session("agent")
+    maps = n.subscribe(vehicle, MAP_KEY)
+    topside = n.session("topside")
+    assert _arrives(maps, topside, MAP_KEY, b"live")  # the subscriber works
+    intruder = n.session("agent")  # a second session with the vehicle's credentials
+    for _ in range(5):
+        intruder.put(MAP_KEY, b"forged")
+    assert _received_within(maps, NOTHING_S) == []
+    # Its telemetry still passes: the ACL drops maps, not the session.
+    poses = n.subscribe(topside, POSE_KEY)
+    assert _arrives(poses, intruder, POSE_KEY, b"pose")
+
+
+def test_without_the_acl_the_same_put_goes_through(net):
+    """Control for the test above: the ACL, not something else, drops the map."""
+    n = net(acl=False)
+    vehicle = n.session("agent")
+    maps = n.subscribe(vehicle, MAP_KEY)
+    intruder = n.session("agent")
+    assert _arrives(maps, intruder, MAP_KEY, b"forged")
+
+
+@pytest.mark.parametrize(
+    "credentials",
+    [(None, None), ("topside", "wrong-password"), ("intruder", "change-me-topside")],
+    ids=["no-credentials", "wrong-password", "unknown-user"],
+)
+def test_sessions_without_valid_credentials_are_refused(net, credentials):
+    n = net()
+    with pytest.raises(zenoh.ZError):
+        n.session("topside", credentials=credentials)
+
+
+def test_plain_tcp_to_the_tls_endpoint_is_refused(net):
+    n = net()
+    with pytest.raises(zenoh.ZError):
+        n.session("topside", endpoint=f"tcp/127.0.0.1:{n.port}")
+    n.session("topside")  # the same port over TLS works
+
+
+def test_a_client_that_does_not_trust_the_router_certificate_is_refused(net):
+    n = net()
+    with pytest.raises(zenoh.ZError):
+        n.session("topside", ca="other.pem")
+
+
+def test_the_agent_link_accepts_the_example_config(certs, tmp_path):
+    """The agent's own config loader takes the file (flags override endpoints)."""
+    link = pytest.importorskip("onboard.link")
+    port = _free_port()
+    conf = link.zenoh_config(connect=[f"tls/127.0.0.1:{port}"], config_file=DOCS / "agent.json5")
+    assert json.loads(conf.get_json("mode")) == "client"
+    assert json.loads(conf.get_json("connect/endpoints")) == [f"tls/127.0.0.1:{port}"]
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "rov"
