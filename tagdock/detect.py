@@ -176,32 +176,35 @@ def tag_pose_ippe(
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Both IPPE_SQUARE solutions ``(camera_T_tag, alt, err, err_alt)`` for
     CONTRACT-order corners, best first; errors are RMS pixels."""
-    obj = tag_object_points(size)
+    return _ippe(corners, tag_object_points(size), camera.K, camera.dist, camera.model)
+
+
+def _ippe(
+    corners: np.ndarray, obj: np.ndarray, K: np.ndarray, dist: np.ndarray, model: str
+) -> tuple[np.ndarray, np.ndarray, float, float]:
     img = np.asarray(corners, dtype=np.float64).reshape(4, 1, 2)
-    if camera.model == "fisheye":
-        img = cv2.fisheye.undistortPoints(img, camera.K, camera.dist, P=camera.K)
+    if model == "fisheye":
+        img = cv2.fisheye.undistortPoints(img, K, dist, P=K)
         dist = None
-    else:
-        dist = camera.dist
-    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(
-        obj, img, camera.K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE
-    )
+    n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     if n == 0:
         raise DetectionError("IPPE found no pose for a tag")
-    poses = [_transform(r, t) for r, t in zip(rvecs, tvecs, strict=True)]
-    errors = [float(e) for e in np.asarray(errs).reshape(-1)]
-    if n == 1:
-        poses.append(poses[0])
-        errors.append(errors[0])
-    order = np.argsort(errors[:2])
-    return poses[order[0]], poses[order[1]], errors[order[0]], errors[order[1]]
+    errors = np.asarray(errs, dtype=np.float64).reshape(-1)
+    a, b = (0, 1) if n > 1 and errors[0] <= errors[1] else ((1, 0) if n > 1 else (0, 0))
+    return (
+        _transform(rvecs[a], tvecs[a]),
+        _transform(rvecs[b], tvecs[b]),
+        float(errors[a]),
+        float(errors[b]),
+    )
 
 
 def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     """``camera_T_object`` from OpenCV's (rvec, tvec) (cv2.Rodrigues: fast for one pose)."""
-    out = np.eye(4)
-    out[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
-    out[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
+    out = np.zeros((4, 4))
+    out[:3, :3] = cv2.Rodrigues(rvec)[0]
+    out[:3, 3] = tvec.reshape(3)
+    out[3, 3] = 1.0
     return out
 
 
@@ -225,6 +228,8 @@ class Detector:
         self._aruco: cv2.aruco.ArucoDetector | None = None
         self._aruco_shape: tuple[int, int] = (0, 0)
         self._lens: LensTable | None = None
+        self._K, self._dist = camera.K, camera.dist
+        self._objects: dict[float, np.ndarray] = {}
 
     def _aruco_for(self, shape: tuple[int, int], decimate: float) -> cv2.aruco.ArucoDetector:
         """The cv2.aruco detector for a (decimated) image shape, rebuilt when it changes."""
@@ -368,13 +373,17 @@ class Detector:
 
     def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
         size = self.spec.size_of(tag_id)
+        obj = self._objects.get(size)
+        if obj is None:
+            obj = self._objects[size] = tag_object_points(size)
         try:
-            best, alt, err, err_alt = tag_pose_ippe(corners, size, self.camera)
+            best, alt, err, err_alt = _ippe(corners, obj, self._K, self._dist, self.camera.model)
         except (DetectionError, cv2.error):
             return None
         if not (np.all(np.isfinite(best)) and math.isfinite(err)):
             return None
-        side = float(np.mean(np.linalg.norm(corners - corners[_PREV], axis=1)))
+        d = corners - corners[_PREV]
+        side = float(np.mean(np.hypot(d[:, 0], d[:, 1])))
         return TagDetection(tag_id, corners, size, best, alt, err, err_alt, side)
 
     def _gate(self, d: TagDetection) -> str | None:
@@ -455,8 +464,9 @@ def decode_quads(
     with np.errstate(divide="ignore", invalid="ignore"):
         x = (xyw[:, 0] / xyw[:, 2]).astype(np.float32)
         y = (xyw[:, 1] / xyw[:, 2]).astype(np.float32)
-    x = np.nan_to_num(x, nan=-1e4, posinf=-1e4, neginf=-1e4)
-    y = np.nan_to_num(y, nan=-1e4, posinf=-1e4, neginf=-1e4)
+    bad = ~(np.isfinite(x) & np.isfinite(y))
+    x[bad] = -1e4
+    y[bad] = -1e4
     samples = cv2.remap(grey, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     values = samples.reshape(k, cells + 2, cells + 2, 9).astype(np.float32).mean(axis=3)
     ring = np.ones((cells + 2, cells + 2), dtype=bool)
@@ -529,17 +539,22 @@ class LensTable:
         return top * (1 - fy) + bottom * fy
 
     def distort(self, normalized: np.ndarray) -> np.ndarray:
-        """Pixels (N, 2) of normalized coordinates (N, 2)."""
+        """Pixels (..., 2) of normalized coordinates (..., 2)."""
         cam = self.camera
         if cam.model != "pinhole":
-            return cam.distort_normalized(normalized)
+            shape = normalized.shape
+            return cam.distort_normalized(normalized.reshape(-1, 2)).reshape(shape)
         k1, k2, p1, p2, k3, k4, k5, k6 = self._coefficients
         x, y = normalized[..., 0], normalized[..., 1]
-        r2 = x * x + y * y
-        radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-        return np.stack([cam.fx * xd + cam.cx, cam.fy * yd + cam.cy], axis=-1)
+        xx, yy, xy = x * x, y * y, x * y
+        r2 = xx + yy
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        if k4 or k5 or k6:
+            radial /= 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        out = np.empty(normalized.shape)
+        out[..., 0] = cam.fx * (x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)) + cam.cx
+        out[..., 1] = cam.fy * (y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy) + cam.cy
+        return out
 
 
 def refine_edges(
@@ -648,7 +663,8 @@ def refine_edges(
         edge = centres + normal[:, None] * offset[..., None]  # (S, P, 2) pixels
         if lens is not None:
             edge = lens.undistort(edge.reshape(-1, 2)).reshape(edge.shape) * scale
-        lines = _fit_lines(edge, np.where(usable, contrast, 0.0)).reshape(k, 4, 3)
+        last = iteration == iterations - 1
+        lines = _fit_lines(edge, np.where(usable, contrast, 0.0), robust=last).reshape(k, 4, 3)
         enough = np.all(usable.sum(axis=1).reshape(k, 4) >= min_points, axis=1)
         new_line = _intersect(lines)  # (K, 4, 2)
         finite = np.all(np.isfinite(new_line), axis=(1, 2))
@@ -662,13 +678,13 @@ def refine_edges(
     return np.where(ok[:, None, None], corners, quads), ok
 
 
-def _fit_lines(points: np.ndarray, weight: np.ndarray) -> np.ndarray:
+def _fit_lines(points: np.ndarray, weight: np.ndarray, robust: bool = True) -> np.ndarray:
     """Weighted total-least-squares lines ``(nx, ny, c)``, ``n.p = c``, of
-    points (S, P, 2) (S, 3); a second pass drops points more than three RMS
-    residuals (and 0.05) off the first line."""
+    points (S, P, 2) (S, 3); if ``robust``, a second pass drops points more
+    than three RMS residuals (and 0.05) off the first line."""
     x, y = points[..., 0], points[..., 1]
     w = weight
-    for rerun in range(2):
+    for rerun in range(2 if robust else 1):
         total = np.maximum(w.sum(axis=1), 1e-12)
         mx = (w * x).sum(axis=1) / total
         my = (w * y).sum(axis=1) / total
@@ -680,7 +696,7 @@ def _fit_lines(points: np.ndarray, weight: np.ndarray) -> np.ndarray:
         cyy = (w * dy * dy).sum(axis=1)
         theta = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)  # direction of the line
         nx, ny = -np.sin(theta), np.cos(theta)
-        if rerun:
+        if rerun or not robust:
             break
         residual = dx * nx[:, None] + dy * ny[:, None]
         rms = np.sqrt((w * residual * residual).sum(axis=1) / total)
