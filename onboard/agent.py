@@ -40,16 +40,15 @@ from onboard.link import AgentLink, zenoh_config
 from onboard.settings import Settings, SettingsError, parse_args, to_toml
 from tagdock.camera import CameraModel, load_camera
 from tagdock.dataset import parse_tags_json
-from tagdock.detect import Detector, DetectorConfig, TagSpec
+from tagdock.detect import Detector, DetectorConfig, TagDetection, TagSpec
 from tagdock.errors import MapError, TagdockError
-from tagdock.geometry import transform_to_pose
 from tagdock.localize import LocalizationResult, Localizer
-from tagdock.messages import DetectionsMsg, LinkState, PoseMsg, StatusMsg
+from tagdock.messages import LinkState, PoseMsg, StatusMsg
 from tagdock.tagmap import TagMap, load_map, loads_map, save_map
 
 log = logging.getLogger("tagdock.agent")
 
-STAGES = ("detect", "localize", "publish", "mavlink", "record", "total")
+STAGES = ("read", "detect", "localize", "publish", "mavlink", "record", "total")
 ATTITUDE_MAX_AGE_S = 1.0  # older autopilot attitude/depth is not used to propagate
 
 
@@ -172,13 +171,15 @@ class Agent:
         t1 = time.perf_counter()
         result = pipeline.localizer.localize(detections.tags, self.tag_map, self.settings.method)
         t2 = time.perf_counter()
-        detections_msg = DetectionsMsg.from_detections(frame.stamp, frame.index, detections.tags)
+        detections_msg = detections_payload(frame.stamp, frame.index, detections.tags)
         pose_msg = self._pose_msg(frame, result)
-        self.link.publish("detections", detections_msg)
+        self.link.publish_json("detections", detections_msg)
         self.link.publish("pose", pose_msg)
         t3 = time.perf_counter()
         if self._vision is not None and result.ok:
-            self._vision.send_fix(frame.stamp, result.map_T_camera, result.covariance)
+            self._vision.send_fix(
+                frame.stamp, result.map_T_camera, result.covariance, frame.captured
+            )
         t4 = time.perf_counter()
         self._thumbnail(frame)
         if self.recorder is not None:
@@ -186,6 +187,7 @@ class Agent:
         t5 = time.perf_counter()
         self._count(result, pose_msg)
         stages = {
+            "read": frame.read_ms,
             "detect": 1e3 * (t1 - t0),
             "localize": 1e3 * (t2 - t1),
             "publish": 1e3 * (t3 - t2),
@@ -251,14 +253,12 @@ class Agent:
         if not result.ok:
             fields["reason"] = str(result.reason) if result.reason else "no_tags"
             if self._vision is not None:
-                carried = self._vision.propagate(frame.stamp)
+                carried = self._vision.propagate(frame.stamp, frame.captured)
                 if carried is not None:
                     map_T_camera, covariance = carried
                     fields["propagated"] = True
         if map_T_camera is not None:
-            p, q = transform_to_pose(map_T_camera)
-            fields["position"] = [float(v) for v in p]
-            fields["quaternion_xyzw"] = [float(v) for v in q]
+            fields.update(_transform_json(map_T_camera))
         if covariance is not None:
             fields["covariance"] = np.asarray(covariance, dtype=float).tolist()
         return PoseMsg(**fields)
@@ -291,7 +291,7 @@ class Agent:
             self.link.publish_image(buf.tobytes())
             self.counters["images_published"] += 1
 
-    def _record(self, frame: CameraFrame, detections: DetectionsMsg, pose: PoseMsg) -> None:
+    def _record(self, frame: CameraFrame, detections: bytes, pose: PoseMsg) -> None:
         rec = self.recorder
         spec = self.grabber.spec or self.spec
         if self._active_camera is not None and spec is not None:
@@ -433,6 +433,61 @@ class Agent:
                 self.recorder.write_status(msg)
         except TagdockError as exc:
             log.warning("status not published: %s", exc)
+
+
+def quaternion_xyzw(R: np.ndarray) -> list[float]:
+    """``[x, y, z, w]`` (w >= 0) of a rotation matrix; a fast scalar version of
+    :func:`tagdock.geometry.matrix_to_quaternion_xyzw` for the per-frame payloads."""
+    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
+    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
+    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    trace = m00 + m11 + m22
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
+    norm = math.sqrt(sum(v * v for v in q))
+    sign = -1.0 if q[3] < 0 else 1.0
+    return [sign * v / norm for v in q]
+
+
+def _transform_json(a_T_b: np.ndarray) -> dict[str, list[float]]:
+    return {
+        "position": [float(v) for v in a_T_b[:3, 3]],
+        "quaternion_xyzw": quaternion_xyzw(a_T_b[:3, :3]),
+    }
+
+
+def detections_payload(stamp: float, frame: int, tags: list[TagDetection]) -> bytes:
+    """The ``detections`` payload (the :class:`DetectionsMsg` shape, as
+    ``DetectionsMsg.from_detections(...)`` would encode it) built without per-field
+    validation: it is on the per-frame path."""
+    out = []
+    for d in tags:
+        out.append(
+            {
+                "id": int(d.id),
+                "corners": [[float(u), float(v)] for u, v in d.corners],
+                "size": float(d.size),
+                "range": d.range,
+                "camera_T_tag": _transform_json(d.camera_T_tag),
+                "reprojection_error": float(d.reprojection_error),
+                "off_axis_deg": d.off_axis_deg,
+                "camera_T_tag_alt": _transform_json(d.camera_T_tag_alt),
+                "reprojection_error_alt": float(d.reprojection_error_alt),
+                "side_px": float(d.side_px),
+            }
+        )
+    message = {"stamp": float(stamp), "frame": int(frame), "tags": out}
+    return json.dumps(message, allow_nan=False, separators=(",", ":")).encode()
 
 
 def _cpu_seconds() -> float:

@@ -23,7 +23,7 @@ import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +58,8 @@ class CameraFrame:
     stamp: float
     image: np.ndarray
     map_T_camera: np.ndarray | None = None
+    read_ms: float = 0.0  # time spent in Camera.read (set by the grabber)
+    captured: float | None = None  # time.monotonic() when the read returned (the grabber's)
 
 
 class Camera(ABC):
@@ -453,7 +455,10 @@ class FrameGrabber:
                     self.map_gt = self.camera.map_gt or self.map_gt
                     self._last_frame = time.monotonic()
                     self._set_state("ok", self.camera.describe())
+                started = time.perf_counter()
                 frame = self.camera.read()
+                read_ms = 1e3 * (time.perf_counter() - started)
+                captured = time.monotonic()
             except EndOfSource as exc:
                 log.info("%s", exc)
                 self.ended = True
@@ -473,7 +478,7 @@ class FrameGrabber:
             self._last_frame = time.monotonic()
             if self.state.state != "ok":
                 self._set_state("ok", self.camera.describe())
-            self._deliver(frame)
+            self._deliver(replace(frame, read_ms=read_ms, captured=captured))
 
     def _deliver(self, frame: CameraFrame) -> None:
         if self.camera.live:

@@ -98,6 +98,10 @@ class AgentLink:
         """Publish a wire message on ``tagdock/VEHICLE/<name>``."""
         self._publishers[name].put(encode(message))
 
+    def publish_json(self, name: str, payload: bytes) -> None:
+        """Publish already-encoded JSON on ``tagdock/VEHICLE/<name>``."""
+        self._publishers[name].put(payload)
+
     def publish_image(self, jpeg: bytes) -> None:
         self._publishers["image"].put(jpeg)
 

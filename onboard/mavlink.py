@@ -28,6 +28,7 @@ import math
 import os
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -393,6 +394,7 @@ class MavlinkBridge:
         water_density: float = 1000.0,
         reconnect_s: float = 2.0,
         link_timeout: float = 3.0,
+        history: int = 512,
     ) -> None:
         self.url = url
         self.system = system
@@ -408,6 +410,8 @@ class MavlinkBridge:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._autopilot = AutopilotState()
+        self._attitudes: deque[tuple[float, Attitude]] = deque(maxlen=history)
+        self._depths: deque[tuple[float, float]] = deque(maxlen=history)
         self._state = LinkState(state="connecting", detail=url)
         self._last_heard: float | None = None
         self.sent = 0
@@ -429,6 +433,13 @@ class MavlinkBridge:
     def autopilot(self) -> AutopilotState:
         with self._lock:
             return self._autopilot
+
+    def sample_at(self, t: float, max_age: float) -> tuple[Attitude | None, float | None]:
+        """The newest attitude and depth received at or before monotonic time ``t``
+        (each None if there is none within ``max_age`` seconds before ``t``)."""
+        with self._lock:
+            attitudes, depths = list(self._attitudes), list(self._depths)
+        return _latest_before(attitudes, t, max_age), _latest_before(depths, t, max_age)
 
     # lifecycle ----------------------------------------------------------------------
     def start(self) -> MavlinkBridge:
@@ -539,8 +550,19 @@ class MavlinkBridge:
             if update:
                 fields = {**self._autopilot.__dict__, **update}
                 self._autopilot = AutopilotState(**fields)
+                if "attitude" in update:
+                    self._attitudes.append((now, update["attitude"]))
+                if "depth" in update:
+                    self._depths.append((now, update["depth"]))
             if self._state.state != "ok":
                 self._state = LinkState(state="ok", detail=f"{self.url}: autopilot heard")
+
+
+def _latest_before(samples: list[tuple[float, Any]], t: float, max_age: float) -> Any:
+    for when, value in reversed(samples):
+        if when <= t:
+            return value if t - when <= max_age else None
+    return None
 
 
 class VisionOutput:
@@ -570,19 +592,18 @@ class VisionOutput:
         self.anchor: Anchor | None = None
         self._previous: tuple[float, NedPose] | None = None
 
-    def _fresh(self) -> tuple[Attitude | None, float | None]:
-        state = self.bridge.autopilot()
-        now = time.monotonic()
-        attitude = state.attitude
-        if state.attitude_time is None or now - state.attitude_time > self.max_autopilot_age_s:
-            attitude = None
-        depth = state.depth
-        if state.depth_time is None or now - state.depth_time > self.max_autopilot_age_s:
-            depth = None
-        return attitude, depth
+    def _at(self, captured: float | None) -> tuple[Attitude | None, float | None]:
+        """The autopilot's attitude and depth at a frame's capture time (monotonic),
+        or the newest ones when it is unknown; None when older than the age limit."""
+        t = time.monotonic() if captured is None else captured
+        return self.bridge.sample_at(t, self.max_autopilot_age_s)
 
     def send_fix(
-        self, stamp: float, map_T_camera: np.ndarray, covariance: np.ndarray | None
+        self,
+        stamp: float,
+        map_T_camera: np.ndarray,
+        covariance: np.ndarray | None,
+        captured: float | None = None,
     ) -> NedPose:
         pose = to_ned(map_T_camera, covariance, self.ned_T_map, self.body_T_camera)
         reset = self.resets.update(pose.position)
@@ -597,7 +618,7 @@ class VisionOutput:
                 velocity_body = pose.ned_T_body[:3, :3].T @ velocity_ned
                 self.bridge.send(odometry(pose, usec, reset, velocity_body))
         self._previous = (stamp, pose)
-        attitude, depth = self._fresh()
+        attitude, depth = self._at(captured)
         self.anchor = Anchor(stamp, pose, attitude, depth)
         return pose
 
@@ -606,13 +627,15 @@ class VisionOutput:
         self.anchor = None
         self._previous = None
 
-    def propagate(self, stamp: float) -> tuple[np.ndarray, np.ndarray | None] | None:
+    def propagate(
+        self, stamp: float, captured: float | None = None
+    ) -> tuple[np.ndarray, np.ndarray | None] | None:
         """``(map_T_camera, covariance)`` carried from the last fix, or None when there
         is none, it is older than ``propagate_max_s`` or the autopilot is silent."""
         anchor = self.anchor
         if anchor is None or stamp - anchor.stamp > self.propagate_max_s:
             return None
-        attitude, depth = self._fresh()
+        attitude, depth = self._at(captured)
         pose = propagate(anchor, stamp, attitude, depth, self.sigma_rate)
         if pose is None:
             return None

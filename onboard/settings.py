@@ -61,7 +61,7 @@ class Settings(BaseModel):
     max_off_axis_deg: float = Field(80.0, gt=0, le=90)
     min_side_px: float = Field(10.0, ge=0)
     max_reprojection_px: float = Field(2.0, gt=0)
-    decimate: float = Field(1.0, ge=1)
+    decimate: float = Field(0.0, ge=0)
     refine: Literal["edge", "subpix", "none"] = "edge"
     # MAVLink
     mavlink: str | None = None
@@ -221,7 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-off-axis-deg", type=float, help="gate: most oblique tag used (deg)")
     g.add_argument("--min-side-px", type=float, help="gate: smallest tag side (px)")
     g.add_argument("--max-reprojection-px", type=float, help="gate: worst tag fit (px RMS)")
-    g.add_argument("--decimate", type=float, help="detect quads on an image scaled by 1/N")
+    g.add_argument(
+        "--decimate",
+        type=float,
+        help="find quads on an image scaled by 1/N (0 = auto: about 640x360)",
+    )
     g.add_argument("--refine", choices=["edge", "subpix", "none"], help="corner refinement")
 
     g = p.add_argument_group("mavlink (ArduSub)")

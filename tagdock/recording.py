@@ -212,8 +212,9 @@ class RecordingWriter:
             self._writer.add_attachment(now, now, "map_gt.json", "application/json", data)
         self._source_written = True
 
-    def write_detections(self, msg: DetectionsMsg) -> None:
-        self._write("detections", msg.model_dump_json().encode())
+    def write_detections(self, msg: DetectionsMsg | bytes) -> None:
+        """A DetectionsMsg, or its JSON bytes as published."""
+        self._write("detections", msg if isinstance(msg, bytes) else msg.model_dump_json().encode())
 
     def write_pose(self, msg: PoseMsg) -> None:
         self._write("pose", msg.model_dump_json().encode())

@@ -35,24 +35,8 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
 
 
 @pytest.fixture(scope="module")
-def dataset(sim_dataset, tmp_path_factory) -> Path:
+def dataset(sim_dataset) -> Path:
     """12 frames of the tank corner at 640x480."""
-    try:
-        from tagdock.sim import write_dataset  # noqa: F401
-    except ImportError:  # the simulator's writer has not landed: render the frames here
-        from tagdock.dataset import DatasetWriter
-        from tagdock.sim.render import render
-        from tagdock.sim.scenes import get_scene
-
-        out = tmp_path_factory.mktemp("agent") / "ds"
-        scene = get_scene("tank_corner")
-        camera = scene.camera_for(640, 480)
-        writer = DatasetWriter(out, camera, scene.spec)
-        rng = np.random.default_rng(3)
-        for stamp, T in scene.trajectory(12, seed=3):
-            writer.add(stamp, render(scene, camera, T, rng), T)
-        writer.close(scene.tag_map)
-        return out
     return sim_dataset("tank_corner", 12, seed=3)
 
 
@@ -291,11 +275,10 @@ class FakeArduSub:
         self.received: list = []
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._run, daemon=True)
-        self.depth0 = 2.0
-        self.t0 = time.monotonic()
+        self.sink_after = 12  # VISION_POSITION_ESTIMATEs, then the vehicle is 0.5 m deeper
 
     def depth(self) -> float:
-        return self.depth0 + 0.2 * (time.monotonic() - self.t0)  # sinking at 0.2 m/s
+        return 2.0 if len(self.of_type("VISION_POSITION_ESTIMATE")) < self.sink_after else 2.5
 
     def _run(self) -> None:
         next_send = 0.0
@@ -326,7 +309,7 @@ class FakeArduSub:
 def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_path):
     from onboard.mavlink import make_body_T_camera, make_ned_T_map, to_ned
 
-    source = restamped(dataset, tmp_path / "gap", dt=0.1, blanks=6)
+    source = restamped(dataset, tmp_path / "gap", dt=0.1, blanks=8)
     port = free_port(socket.SOCK_DGRAM)
     values = agent_values(
         listener,
@@ -337,13 +320,13 @@ def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_pat
         mavlink=f"udpout:127.0.0.1:{port}",
         map_heading_deg=30.0,
         camera_rpy_deg=[0.0, -10.0, 0.0],
-        propagate_max_s=0.35,
+        propagate_max_s=0.55,
     )
     with FakeArduSub(port) as fake, AgentThread(**values) as agent:
         assert agent.join() == 0
         time.sleep(0.3)
     poses = sorted(listener.poses, key=lambda p: p.frame)
-    assert len(poses) == 18
+    assert len(poses) == 20
     fixes = [p for p in poses if p.status == "fix"]
     assert len(fixes) == 12
     vpe = fake.of_type("VISION_POSITION_ESTIMATE")
@@ -364,21 +347,24 @@ def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_pat
     heartbeats = fake.of_type("HEARTBEAT")
     assert heartbeats and heartbeats[0].get_srcComponent() == 197
 
-    # the six tagless frames: three carried with attitude and depth, then plain dropouts
+    # the eight tagless frames: five carried with attitude and depth, then plain dropouts
     gap = poses[12:]
     assert all(p.status == "dropout" and p.reason == "no_tags" for p in gap)
     carried = [p for p in gap if p.propagated]
-    assert [p.frame for p in carried] == [12, 13, 14]
-    assert all(p.position is None for p in gap[3:])
+    assert [p.frame for p in carried] == [12, 13, 14, 15, 16]
+    assert all(p.position is None for p in gap[5:])
     last_fix = to_ned(fixes[-1].map_T_camera(), None, ned_T_map, body_T_camera)
-    variances = []
+    variances, sinkings = [], []
     for p in carried:
         ned = to_ned(p.map_T_camera(), None, ned_T_map, body_T_camera)
         np.testing.assert_allclose(ned.position[:2], last_fix.position[:2], atol=1e-6)
-        sinking = ned.position[2] - last_fix.position[2]
-        dt = p.stamp - fixes[-1].stamp
-        assert 0.2 * dt - 0.05 < sinking < 0.2 * dt + 0.05  # the fake sinks at 0.2 m/s
+        sinkings.append(ned.position[2] - last_fix.position[2])
         variances.append(np.array(p.covariance)[3, 3])
+    # the fake goes 0.5 m deeper once it has the last fix: the carried poses follow
+    assert all(
+        s == pytest.approx(0.0, abs=1e-9) or s == pytest.approx(0.5, abs=1e-4) for s in sinkings
+    ), sinkings
+    assert sinkings[-1] == pytest.approx(0.5, abs=1e-4)
     assert variances == sorted(variances) and variances[-1] > variances[0]
     assert listener.status[-1].mavlink.state == "ok"
 
@@ -462,3 +448,38 @@ def test_agent_script_runs_as_a_file():
         "--config",
     ):
         assert flag in out.stdout
+
+
+def test_fast_payloads_match_the_wire_models(dataset):
+    from onboard.agent import detections_payload, quaternion_xyzw
+    from tagdock.detect import Detector
+    from tagdock.geometry import quaternion_xyzw_to_matrix
+    from tagdock.messages import DetectionsMsg
+
+    rng = np.random.default_rng(9)
+    from scipy.spatial.transform import Rotation
+
+    for R in Rotation.random(200, random_state=rng).as_matrix():
+        q = quaternion_xyzw(R)
+        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
+        np.testing.assert_allclose(quaternion_xyzw_to_matrix(np.array(q)), R, atol=1e-12)
+    for R in (np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])):  # w = 0 cases
+        np.testing.assert_allclose(quaternion_xyzw_to_matrix(np.array(quaternion_xyzw(R))), R)
+
+    ds = open_dataset(dataset)
+    frame = next(ds.iter_frames())
+    tags = Detector(ds.camera, ds.spec).detect(frame.image).tags
+    assert tags
+    fast = decode(DetectionsMsg, detections_payload(frame.stamp, frame.index, tags))
+    slow = DetectionsMsg.from_detections(frame.stamp, frame.index, tags)
+    assert fast.stamp == slow.stamp and fast.frame == slow.frame
+    for a, b in zip(fast.to_detections(), slow.to_detections(), strict=True):
+        assert a.id == b.id and a.size == b.size
+        np.testing.assert_allclose(a.corners, b.corners)
+        np.testing.assert_allclose(a.camera_T_tag, b.camera_T_tag, atol=1e-12)
+        np.testing.assert_allclose(a.camera_T_tag_alt, b.camera_T_tag_alt, atol=1e-12)
+    assert fast.model_dump(exclude={"tags"}) == slow.model_dump(exclude={"tags"})
+    for a, b in zip(fast.tags, slow.tags, strict=True):
+        keep = {"id", "size", "range", "reprojection_error", "off_axis_deg", "side_px"}
+        assert a.model_dump(include=keep) == pytest.approx(b.model_dump(include=keep))
+        assert a.corners == b.corners
