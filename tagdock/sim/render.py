@@ -49,7 +49,7 @@ TAG_WHITE = 0.88
 class RenderOptions:
     """How an image looks. Distances in metres, noise in 8-bit levels."""
 
-    supersample: int = 4  # sub-pixels per axis on edge pixels of tags
+    supersample: int = 3  # sub-pixels per axis on edge pixels of tags (clean(): 4)
     absorption_bgr: tuple[float, float, float] = (0.09, 0.07, 0.40)  # beta, 1/m
     backscatter_bgr: tuple[float, float, float] = (0.46, 0.40, 0.13)  # B, veiling light
     haze: float = 1.0  # scales absorption and backscatter (0: clear water)
@@ -82,6 +82,7 @@ class RenderOptions:
     def clean(cls, **changes) -> RenderOptions:
         """Geometry only: no haze, vignetting, blur, noise, particles or JPEG."""
         base = cls(
+            supersample=4,
             haze=0.0,
             vignetting=0.0,
             blur_sigma=0.0,
@@ -154,18 +155,18 @@ def _grain(seed: int = 2024) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class RayGrid:
     """Per-pixel rays of one camera: normalized undistorted coordinates of the
-    pixel centres (H, W, 2) float64 and their derivatives along u and v; the
-    same at the background's coarser resolution (``coarse`` pixels of
-    ``factor`` x ``factor``), with ray lengths |(x, y, 1)| and the radial
-    vignetting term r^2 (0 at the principal point, 1 at the image corner)."""
+    pixel centres (H, W, 2) float64; the same at the background's coarser
+    resolution (``coarse`` pixels of ``factor`` x ``factor``), with ray lengths
+    |(x, y, 1)| and the radial vignetting term r^2 (0 at the principal point,
+    1 at the image corner)."""
 
     normalized: np.ndarray
-    d_du: np.ndarray
-    d_dv: np.ndarray
     factor: int
     coarse: np.ndarray
     coarse_length: np.ndarray
     coarse_falloff: np.ndarray
+    coarse_x: np.ndarray
+    coarse_y: np.ndarray
     fov_lo: np.ndarray  # bounds of the normalized coordinates seen, a little widened
     fov_hi: np.ndarray
 
@@ -207,8 +208,6 @@ def ray_grid(camera: CameraModel) -> RayGrid:
     u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
     pixels = np.stack([u, v], axis=-1).reshape(-1, 2)
     normalized = undistort_grid(camera, pixels).reshape(h, w, 2)
-    d_du = np.gradient(normalized, axis=1) if w > 1 else np.zeros_like(normalized)
-    d_dv = np.gradient(normalized, axis=0) if h > 1 else np.zeros_like(normalized)
     factor = 2 if min(w, h) >= 64 else 1
     size = (max(1, w // factor), max(1, h // factor))
     coarse = cv2.resize(normalized, size, interpolation=cv2.INTER_AREA).astype(np.float32)
@@ -223,19 +222,17 @@ def ray_grid(camera: CameraModel) -> RayGrid:
     widen = 0.02 * (hi - lo)
     grid = RayGrid(
         normalized,
-        d_du.astype(np.float32),
-        d_dv.astype(np.float32),
         factor,
         coarse,
         length,
         r2.astype(np.float32),
+        np.ascontiguousarray(coarse[..., 0]),
+        np.ascontiguousarray(coarse[..., 1]),
         lo - widen,
         hi + widen,
     )
     for a in (
         grid.normalized,
-        grid.d_du,
-        grid.d_dv,
         grid.coarse,
         grid.coarse_length,
         grid.coarse_falloff,
@@ -265,13 +262,14 @@ def render(
     rays = ray_grid(camera)
     camera_T_map = invert(map_T_camera)
     coarse_radiance, coarse_depth = _background(scene, rays, map_T_camera)
-    size = (camera.width, camera.height)
-    radiance = cv2.resize(coarse_radiance, size, interpolation=cv2.INTER_LINEAR)
+    water = _water(coarse_depth, rays, options)
+    coarse_image = cv2.add(cv2.multiply(coarse_radiance, water.gain), water.veil)
+    image = cv2.resize(coarse_image, (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
     # Tags and panels are inside the (convex) tank, so nothing of the tank can
     # hide them: the depth buffer holds panels and tags only.
     depth = np.full((camera.height, camera.width), np.inf)
     for panel in scene.panels:
-        _draw_panel(panel, camera, rays, camera_T_map, radiance, depth)
+        _draw_panel(panel, camera, rays, camera_T_map, image, depth, water)
     tags = sorted(
         scene.tag_map.tags.values(),
         key=lambda t: -float((camera_T_map @ t.map_T_tag)[2, 3]),
@@ -285,64 +283,68 @@ def render(
             camera,
             rays,
             camera_T_map,
-            radiance,
+            image,
             depth,
+            water,
             options.supersample,
         )
-    gain, veil = _water(coarse_depth, rays, options)
-    gain = cv2.resize(gain, size, interpolation=cv2.INTER_LINEAR)
-    veil = cv2.resize(veil, size, interpolation=cv2.INTER_LINEAR)
-    return _finish(radiance, gain, veil, options, rng)
+    return _finish(image, options, rng)
+
+
+_FACE_COLOURS = np.array(
+    [
+        [0.74, 0.72, 0.64],  # walls x = lo, x = hi
+        [0.74, 0.72, 0.64],
+        [0.70, 0.70, 0.66],  # walls y = lo, y = hi
+        [0.70, 0.70, 0.66],
+        [0.58, 0.62, 0.60],  # floor
+        [0.95, 0.93, 0.86],  # water surface, seen from below
+    ],
+    dtype=np.float32,
+)
 
 
 def _background(
     scene: Scene, rays: RayGrid, map_T_camera: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Radiance (h, w, 3) float32 of the tank's walls, floor and water surface
-    at the coarse resolution, and the camera-z depth (h, w) of those hits."""
+    """Radiance (h, w, 3) float32 of the tank's walls (0.25 m tiles with grout
+    and grain), floor and water surface at the coarse resolution, and the
+    camera-z depth (h, w) of those hits. The camera must be inside the tank."""
     R = map_T_camera[:3, :3].astype(np.float32)
     c = map_T_camera[:3, 3]
-    x, y = rays.coarse[..., 0], rays.coarse[..., 1]
+    x, y = rays.coarse_x, rays.coarse_y
     d = [R[k, 0] * x + R[k, 1] * y + R[k, 2] for k in range(3)]
     lo, hi = scene.tank.lo, scene.tank.hi
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ts = []
         for k in range(3):
-            bound = np.where(d[k] > 0, np.float32(hi[k] - c[k]), np.float32(lo[k] - c[k]))
-            t = bound / d[k]
-            ts.append(np.where(t > 0, t, np.float32(np.inf)))
-    stack = np.stack(ts)
-    axis = np.argmin(stack, axis=0)
-    depth = np.minimum(np.take_along_axis(stack, axis[None], 0)[0], np.float32(1e4))
-    face = (2 * axis + (np.take_along_axis(np.stack(d), axis[None], 0)[0] > 0)).astype(np.int8)
-    p = [np.float32(c[k]) + depth * d[k] for k in range(3)]
-    s = np.where(axis == 0, p[1], p[0])
-    t = np.where(axis == 2, p[1], p[2])
-    s4, t4 = s * np.float32(4.0), t * np.float32(4.0)  # 0.25 m tiles
-    fs, ft = s4 - np.floor(s4), t4 - np.floor(t4)
-    half_grout = np.float32(0.012 * 4.0 / 2.0)
-    grout = (np.minimum(fs, 1 - fs) < half_grout) | (np.minimum(ft, 1 - ft) < half_grout)
+            inv = np.float32(1.0) / d[k]
+            # inside the box hi - c > 0 > lo - c: the exit is the positive one
+            ts.append(np.maximum(np.float32(hi[k] - c[k]) * inv, np.float32(lo[k] - c[k]) * inv))
+    depth = np.minimum(np.minimum(ts[0], ts[1]), ts[2])
+    on_x = ts[0] == depth
+    on_z = (ts[2] == depth) & ~on_x
+    on_y = ~on_x & ~on_z
+    face = np.where(on_x, d[0] > 0, np.where(on_y, 2 + (d[1] > 0), 4 + (d[2] > 0)))
+    face = face.astype(np.intp)
+    depth = np.minimum(depth, np.float32(1e4))
+    p0 = np.float32(c[0]) + depth * d[0]
+    p1 = np.float32(c[1]) + depth * d[1]
+    s = np.where(on_x, p1, p0) * np.float32(4.0)  # in 0.25 m tiles
+    t = np.where(on_z, p1, np.float32(c[2]) + depth * d[2]) * np.float32(4.0)
+    fs = np.abs(s - np.round(s))
+    ft = np.abs(t - np.round(t))
+    grout = (np.minimum(fs, ft) < np.float32(0.024)).astype(np.float32)
     grain = _grain()
-    gi = (s * 80).astype(np.int64) + 97 * face & 255
-    gj = (t * 80).astype(np.int64) & 255
-    tile = ((np.floor(s4) * 7 + np.floor(t4) * 13).astype(np.int64) + 31 * face) & 255
+    gi = ((s * np.float32(20.0)).astype(np.int32) + 97 * face) & 255
+    gj = (t * np.float32(20.0)).astype(np.int32) & 255
+    tile = (s.astype(np.int32) * 7 + t.astype(np.int32) * 13 + 31 * face) & 255
     shade = 1.0 + 0.07 * grain[gi, gj] + 0.04 * grain[tile, 17] - 0.3 * grout
     surface = face == 5
     if surface.any():
-        ripple = 1.0 + 0.08 * np.sin(p[0] * 9.0 + 3.0 * np.sin(p[1] * 5.0))
-        shade = np.where(surface, ripple, shade)
-    colours = np.array(
-        [
-            [0.74, 0.72, 0.64],  # x walls
-            [0.74, 0.72, 0.64],
-            [0.70, 0.70, 0.66],  # y walls
-            [0.70, 0.70, 0.66],
-            [0.58, 0.62, 0.60],  # floor
-            [0.95, 0.93, 0.86],  # water surface, seen from below
-        ],
-        dtype=np.float32,
-    )
-    radiance = colours[face] * shade.astype(np.float32)[..., None]
+        ripple = 1.0 + 0.08 * np.sin(p0[surface] * 9.0 + 3.0 * np.sin(p1[surface] * 5.0))
+        shade[surface] = ripple
+    radiance = _FACE_COLOURS[face] * shade[..., None]
     return radiance, depth
 
 
@@ -411,6 +413,18 @@ def _bbox(
     return u0, v0, u1, v1
 
 
+def _may_see(centre: np.ndarray, radius: float, rays: RayGrid) -> bool:
+    """False when a sphere (camera frame) is surely outside the field of view."""
+    z = centre[2]
+    if z < -radius:
+        return False
+    if z <= radius:
+        return True
+    slack = radius / (z - radius)
+    xy = centre[:2] / z
+    return bool(np.all(xy + slack >= rays.fov_lo) and np.all(xy - slack <= rays.fov_hi))
+
+
 def _plane_hits(obj_T_camera: np.ndarray, normalized: np.ndarray):
     """Intersections of camera rays (normalized coordinates, (..., 2)) with an
     object's z = 0 plane: object-frame x, y, and camera-z depth t (inf if the
@@ -433,8 +447,9 @@ def _draw_panel(
     camera: CameraModel,
     rays: RayGrid,
     camera_T_map: np.ndarray,
-    radiance: np.ndarray,
+    image: np.ndarray,
     depth: np.ndarray,
+    water: Water,
 ) -> None:
     camera_T_panel = camera_T_map @ panel.map_T_panel
     panel_T_camera = invert(camera_T_panel)
@@ -452,8 +467,9 @@ def _draw_panel(
     gj = np.floor(py * 150).astype(np.int64) & 255
     shade = (1.0 + 0.05 * grain[gi, gj]).astype(np.float32)
     colour = np.array(panel.colour_bgr, dtype=np.float32)
-    region = radiance[v0:v1, u0:u1]
-    region[hit] = colour * shade[hit][:, None]
+    gain, veil = water.patch(box)
+    region = image[v0:v1, u0:u1]
+    region[hit] = (colour * shade[hit][:, None]) * gain[hit] + veil[hit]
     depth[v0:v1, u0:u1] = np.where(hit, t, depth[v0:v1, u0:u1])
 
 
@@ -491,8 +507,9 @@ def _draw_tag(
     camera: CameraModel,
     rays: RayGrid,
     camera_T_map: np.ndarray,
-    radiance: np.ndarray,
+    image: np.ndarray,
     depth: np.ndarray,
+    water: Water,
     supersample: int,
 ) -> None:
     camera_T_tag = camera_T_map @ tag.map_T_tag
@@ -504,6 +521,8 @@ def _draw_tag(
     module = tag.size / n_black
     margin_cells = max(1, math.ceil(margin_modules))
     half = tag.size / 2 + margin_cells * module
+    if not _may_see(camera_T_tag[:3, 3], math.sqrt(2.0) * half, rays):
+        return
     box = _bbox(camera, rays, camera_T_tag, half, half)
     if box is None:
         return
@@ -511,8 +530,8 @@ def _draw_tag(
     grid = _tag_grid(tag.id, family, margin_cells)
     n_norm = rays.normalized[v0:v1, u0:u1]
     x, y, t = _plane_hits(tag_T_camera, n_norm)
-    a = (x + half) / module
-    b = (half - y) / module
+    a = ((x + half) / module).astype(np.float32)
+    b = ((half - y) / module).astype(np.float32)
     if a.shape[0] >= 2 and a.shape[1] >= 2:
         a_u, a_v = np.gradient(a, axis=1), np.gradient(a, axis=0)
         b_u, b_v = np.gradient(b, axis=1), np.gradient(b, axis=0)
@@ -550,64 +569,85 @@ def _draw_tag(
         ev, eu = np.nonzero(edge)
         white[ev, eu], alpha[ev, eu] = _supersample_tag(
             grid,
-            tag_T_camera,
-            rays,
-            ev + v0,
-            eu + u0,
-            half,
-            module,
-            supersample,
+            a[ev, eu],
+            b[ev, eu],
             (a_u[ev, eu], a_v[ev, eu], b_u[ev, eu], b_v[ev, eu]),
+            supersample,
         )
     alpha = alpha.astype(np.float32)
     grey = (TAG_BLACK * alpha + (TAG_WHITE - TAG_BLACK) * white).astype(np.float32)
-    region = radiance[v0:v1, u0:u1]
+    gain, veil = water.patch(box)
+    region = image[v0:v1, u0:u1]
     covered = alpha > 0
-    region[covered] = region[covered] * (1.0 - alpha[covered])[:, None] + grey[covered][:, None]
+    a = alpha[covered][:, None]
+    region[covered] = (
+        region[covered] * (1.0 - a) + grey[covered][:, None] * gain[covered] + a * veil[covered]
+    )
     depth[v0:v1, u0:u1] = np.where(alpha > 0.5, t, depth[v0:v1, u0:u1])
 
 
 def _supersample_tag(
-    grid: np.ndarray,
-    tag_T_camera: np.ndarray,
-    rays: RayGrid,
-    v: np.ndarray,
-    u: np.ndarray,
-    half: float,
-    module: float,
-    supersample: int,
-    jac,
+    grid: np.ndarray, a: np.ndarray, b: np.ndarray, jac: tuple, supersample: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (white, alpha) over ``supersample``^2 sub-pixel boxes of pixels (v, u)."""
+    """Mean (white, alpha) over ``supersample``^2 sub-pixel boxes of pixels whose
+    centres are at module coordinates (a, b) with Jacobian ``jac`` = (da/du,
+    da/dv, db/du, db/dv). Within a pixel the map from image to tag plane is
+    taken as affine (its curvature moves a sub-pixel by < 1e-4 px here)."""
     k = (np.arange(supersample) + 0.5) / supersample - 0.5
     du, dv = np.meshgrid(k, k)
     du, dv = du.reshape(1, -1), dv.reshape(1, -1)
-    base = rays.normalized[v, u][:, None, :]
-    n_du = rays.d_du[v, u].astype(float)[:, None, :]
-    n_dv = rays.d_dv[v, u].astype(float)[:, None, :]
-    sub = base + n_du * du[..., None] + n_dv * dv[..., None]
-    x, y, t = _plane_hits(tag_T_camera, sub)
-    a = (x + half) / module
-    b = (half - y) / module
     a_u, a_v, b_u, b_v = (j[:, None] for j in jac)
+    sa = a[:, None] + a_u * du + a_v * dv
+    sb = b[:, None] + b_u * du + b_v * dv
     scale = 0.5 / supersample
-    ha = scale * (np.abs(a_u) + np.abs(a_v))
-    hb = scale * (np.abs(b_u) + np.abs(b_v))
-    white, alpha = _box_lookup(
-        grid, a, b, np.broadcast_to(ha, a.shape), np.broadcast_to(hb, b.shape)
-    )
-    hit = np.isfinite(t)
-    white = np.where(hit, white, 0.0)
-    alpha = np.where(hit, alpha, 0.0)
+    ha = np.broadcast_to(scale * (np.abs(a_u) + np.abs(a_v)), sa.shape)
+    hb = np.broadcast_to(scale * (np.abs(b_u) + np.abs(b_v)), sb.shape)
+    white, alpha = _box_lookup(grid, sa, sb, ha, hb)
     return white.mean(axis=1), alpha.mean(axis=1)
 
 
-def _water(
-    depth: np.ndarray, rays: RayGrid, options: RenderOptions
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel gain and veiling light (coarse (h, w, 3), 8-bit levels) so that
-    the image is ``radiance * gain + veil``: light colour, exposure, absorption
-    and backscatter along the ray, vignetting."""
+@dataclass(frozen=True, eq=False)
+class Water:
+    """What lies between a surface and the sensor, per coarse pixel (h, w, 3),
+    in 8-bit levels: an image is ``radiance * gain + veil`` (light colour,
+    exposure, absorption and backscatter along the ray, vignetting)."""
+
+    gain: np.ndarray
+    veil: np.ndarray
+    factor: int
+    shape: tuple[int, int]  # full-resolution (height, width)
+
+    def patch(self, box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+        """(gain, veil) at full resolution over the pixel box (u0, v0, u1, v1),
+        interpolated as the full-image resize would."""
+        u0, v0, u1, v1 = box
+        f = self.factor
+        if f == 1:
+            return self.gain[v0:v1, u0:u1], self.veil[v0:v1, u0:u1]
+        hc, wc = self.gain.shape[:2]
+        j0, j1 = max(v0 // f - 1, 0), min((v1 - 1) // f + 2, hc)
+        i0, i1 = max(u0 // f - 1, 0), min((u1 - 1) // f + 2, wc)
+        out = []
+        for coarse in (self.gain, self.veil):
+            up = cv2.resize(
+                coarse[j0:j1, i0:i1], ((i1 - i0) * f, (j1 - j0) * f), interpolation=cv2.INTER_LINEAR
+            )
+            need_v, need_u = v1 - j0 * f, u1 - i0 * f
+            if up.shape[0] < need_v or up.shape[1] < need_u:  # odd image sizes
+                up = cv2.copyMakeBorder(
+                    up,
+                    0,
+                    max(0, need_v - up.shape[0]),
+                    0,
+                    max(0, need_u - up.shape[1]),
+                    cv2.BORDER_REPLICATE,
+                )
+            out.append(up[v0 - j0 * f : need_v, u0 - i0 * f : need_u])
+        return out[0], out[1]
+
+
+def _water(depth: np.ndarray, rays: RayGrid, options: RenderOptions) -> Water:
+    """The :class:`Water` of a frame from the coarse depth of the tank."""
     scale = np.float32(255.0 * options.exposure)
     vignette = (1.0 - np.float32(options.vignetting) * rays.coarse_falloff)[..., None]
     cast = np.array(options.cast_bgr, dtype=np.float32)
@@ -622,28 +662,25 @@ def _water(
         veil = np.zeros((*depth.shape, 3), dtype=np.float32)
     gain = np.ascontiguousarray(gain * vignette * scale, dtype=np.float32)
     veil = np.ascontiguousarray(veil * vignette * scale, dtype=np.float32)
-    return gain, veil
+    full = (rays.normalized.shape[0], rays.normalized.shape[1])
+    return Water(gain, veil, rays.factor, full)
 
 
-def _finish(
-    radiance: np.ndarray,
-    gain: np.ndarray,
-    veil: np.ndarray,
-    options: RenderOptions,
-    rng: np.random.Generator,
-) -> np.ndarray:
-    """Water, optics and sensor: radiance (H, W, 3) → BGR uint8."""
-    image = cv2.add(cv2.multiply(radiance, gain), veil)
+def _finish(image: np.ndarray, options: RenderOptions, rng: np.random.Generator) -> np.ndarray:
+    """Optics and sensor: the image in 8-bit levels (H, W, 3) float32 → BGR uint8."""
     if options.particles > 0:
         image = _particles(image, rng, options.particles)
     if options.blur_sigma > 0:
         image = cv2.GaussianBlur(image, (0, 0), options.blur_sigma)
+    out = np.clip(image + np.float32(0.5), 0, 255).astype(np.uint8)
     if options.read_noise > 0 or options.shot_noise > 0:
-        level = np.maximum(image[..., 1], 0.0)
-        sigma = np.sqrt(np.float32(options.read_noise**2) + np.float32(options.shot_noise) * level)
-        noise = sigma * rng.standard_normal(level.shape, dtype=np.float32)
-        image = cv2.add(image, cv2.merge([noise, noise, noise]))
-    out = np.clip(image + 0.5, 0, 255).astype(np.uint8)
+        levels = np.arange(256, dtype=np.float32)
+        sigma_of = np.sqrt(
+            np.float32(options.read_noise**2) + np.float32(options.shot_noise) * levels
+        )
+        sigma = sigma_of[out[..., 1]]
+        noise = sigma * rng.standard_normal(sigma.shape, dtype=np.float32)
+        out = cv2.add(out, cv2.merge([noise, noise, noise]), dtype=cv2.CV_8U)
     if options.jpeg_quality is not None:
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, options.jpeg_quality])
         if not ok:
@@ -653,18 +690,22 @@ def _finish(
 
 
 def _particles(image: np.ndarray, rng: np.random.Generator, count: int) -> np.ndarray:
-    """Marine snow: small soft bright specks at random places; ``count`` and
-    their size are for a 1280x720 image and scale with the image."""
+    """Marine snow: small soft bright Gaussian specks at random places, added
+    in place; ``count`` and their size are for a 1280x720 image and scale with it."""
     h, w = image.shape[:2]
     scale = w / 1280.0
-    layer = np.zeros((h, w), dtype=np.uint8)
     n = int(rng.poisson(count * (w * h) / (1280.0 * 720.0)))
     for _ in range(n):
-        centre = (int(rng.uniform(0, w) * 16), int(rng.uniform(0, h) * 16))
-        radius = max(8, int(rng.uniform(0.6, 2.2) * scale * 16))
-        level = int(rng.integers(30, 110))
-        cv2.circle(layer, centre, radius, level, -1, cv2.LINE_AA, shift=4)
-    return cv2.add(image, cv2.merge([layer.astype(np.float32) * np.float32(0.8)] * 3))
+        u, v = rng.uniform(0, w), rng.uniform(0, h)
+        sigma = max(0.4, rng.uniform(0.4, 1.3) * scale)
+        level = np.float32(rng.uniform(25.0, 90.0))
+        r = math.ceil(3 * sigma)
+        u0, u1 = max(int(u) - r, 0), min(int(u) + r + 1, w)
+        v0, v1 = max(int(v) - r, 0), min(int(v) + r + 1, h)
+        gu = np.exp(-0.5 * ((np.arange(u0, u1) - u) / sigma) ** 2).astype(np.float32)
+        gv = np.exp(-0.5 * ((np.arange(v0, v1) - v) / sigma) ** 2).astype(np.float32)
+        image[v0:v1, u0:u1] += (level * np.outer(gv, gu))[..., None]
+    return image
 
 
 # --------------------------------------------------------------------------- ground truth
