@@ -35,7 +35,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from onboard.camera import CameraFrame, FrameGrabber, OpenCVCamera, make_camera
+from onboard.camera import Camera, CameraFrame, FrameGrabber, OpenCVCamera, make_camera
 from onboard.link import AgentLink, zenoh_config
 from onboard.settings import Settings, SettingsError, parse_args, to_toml
 from tagdock.camera import CameraModel, load_camera
@@ -543,20 +543,24 @@ def live_spec(settings: Settings) -> TagSpec:
 
 
 @contextmanager
-def open_agent(settings: Settings, keep_timings: bool = False) -> Iterator[Agent]:
+def open_agent(
+    settings: Settings, keep_timings: bool = False, camera: Camera | None = None
+) -> Iterator[Agent]:
     """The agent with its camera, Zenoh session, MAVLink link and recorder open.
+    ``camera`` replaces the one ``settings.source`` names (benchmarks, tests).
     Raises a TagdockError for bad start-up input (source, map, camera file)."""
-    if settings.source is None:
+    if settings.source is None and camera is None:
         raise SettingsError("no source: give --source (or source = ... in --config)")
     tag_map, map_origin = initial_map(settings)
     camera_model = load_camera(settings.camera) if settings.camera is not None else None
-    camera = make_camera(
-        settings.source,
-        realtime=settings.realtime,
-        sim_seed=settings.sim_seed,
-        sim_fps=settings.sim_fps,
-        read_timeout=settings.stall_timeout,
-    )
+    if camera is None:
+        camera = make_camera(
+            settings.source,
+            realtime=settings.realtime,
+            sim_seed=settings.sim_seed,
+            sim_fps=settings.sim_fps,
+            read_timeout=settings.stall_timeout,
+        )
     if isinstance(camera, OpenCVCamera) and camera_model is None:
         raise SettingsError(f"source {settings.source}: a live camera needs --camera camera.json")
     conf = zenoh_config(settings.listen, settings.connect, settings.zenoh_config)
