@@ -262,14 +262,13 @@ def render(
     rays = ray_grid(camera)
     camera_T_map = invert(map_T_camera)
     coarse_radiance, coarse_depth = _background(scene, rays, map_T_camera)
+    _draw_panels(scene.panels, rays, camera_T_map, coarse_radiance, coarse_depth)
     water = _water(coarse_depth, rays, options)
     coarse_image = cv2.add(cv2.multiply(coarse_radiance, water.gain), water.veil)
     image = cv2.resize(coarse_image, (camera.width, camera.height), interpolation=cv2.INTER_LINEAR)
-    # Tags and panels are inside the (convex) tank, so nothing of the tank can
-    # hide them: the depth buffer holds panels and tags only.
+    # Tags are inside the (convex) tank, so nothing of the tank can hide them:
+    # the depth buffer holds tags only, panels are tested exactly per tag.
     depth = np.full((camera.height, camera.width), np.inf)
-    for panel in scene.panels:
-        _draw_panel(panel, camera, rays, camera_T_map, image, depth, water)
     tags = sorted(
         scene.tag_map.tags.values(),
         key=lambda t: -float((camera_T_map @ t.map_T_tag)[2, 3]),
@@ -277,6 +276,7 @@ def render(
     margin = scene.tag_margin_modules
     for tag in tags:
         _draw_tag(
+            scene.panels,
             tag,
             scene.tag_map.family,
             margin,
@@ -442,35 +442,35 @@ def _plane_hits(obj_T_camera: np.ndarray, normalized: np.ndarray):
     return px, py, t
 
 
-def _draw_panel(
-    panel,
-    camera: CameraModel,
-    rays: RayGrid,
-    camera_T_map: np.ndarray,
-    image: np.ndarray,
-    depth: np.ndarray,
-    water: Water,
+def _draw_panels(
+    panels, rays: RayGrid, camera_T_map: np.ndarray, radiance: np.ndarray, depth: np.ndarray
 ) -> None:
-    camera_T_panel = camera_T_map @ panel.map_T_panel
-    panel_T_camera = invert(camera_T_panel)
-    if panel_T_camera[2, 3] <= 0:
-        return
-    box = _bbox(camera, rays, camera_T_panel, panel.width / 2, panel.height / 2)
-    if box is None:
-        return
-    u0, v0, u1, v1 = box
-    px, py, t = _plane_hits(panel_T_camera, rays.normalized[v0:v1, u0:u1])
-    inside = (np.abs(px) <= panel.width / 2) & (np.abs(py) <= panel.height / 2)
-    hit = inside & (t < depth[v0:v1, u0:u1])
+    """Paint the panels (e.g. a docking plate) into the coarse background."""
     grain = _grain()
-    gi = np.floor(px * 150).astype(np.int64) & 255
-    gj = np.floor(py * 150).astype(np.int64) & 255
-    shade = (1.0 + 0.05 * grain[gi, gj]).astype(np.float32)
-    colour = np.array(panel.colour_bgr, dtype=np.float32)
-    gain, veil = water.patch(box)
-    region = image[v0:v1, u0:u1]
-    region[hit] = (colour * shade[hit][:, None]) * gain[hit] + veil[hit]
-    depth[v0:v1, u0:u1] = np.where(hit, t, depth[v0:v1, u0:u1])
+    for panel in panels:
+        panel_T_camera = invert(camera_T_map @ panel.map_T_panel)
+        if panel_T_camera[2, 3] <= 0:  # seen from behind
+            continue
+        px, py, t = _plane_hits(panel_T_camera, rays.coarse)
+        hit = (np.abs(px) <= panel.width / 2) & (np.abs(py) <= panel.height / 2) & (t < depth)
+        if not hit.any():
+            continue
+        gi = (px[hit] * 150).astype(np.int32) & 255
+        gj = (py[hit] * 150).astype(np.int32) & 255
+        shade = 1.0 + 0.05 * grain[gi, gj]
+        radiance[hit] = np.array(panel.colour_bgr, dtype=np.float32) * shade[:, None]
+        depth[hit] = t[hit]
+
+
+def _panel_depth(panels, camera_T_map: np.ndarray, normalized: np.ndarray) -> np.ndarray:
+    """Camera-z depth of the nearest panel along each ray (inf where none)."""
+    nearest = np.full(normalized.shape[:2], np.inf)
+    for panel in panels:
+        panel_T_camera = invert(camera_T_map @ panel.map_T_panel)
+        px, py, t = _plane_hits(panel_T_camera, normalized)
+        inside = (np.abs(px) <= panel.width / 2) & (np.abs(py) <= panel.height / 2)
+        nearest = np.where(inside & (t < nearest), t, nearest)
+    return nearest
 
 
 def _box_lookup(grid: np.ndarray, a: np.ndarray, b: np.ndarray, ha: np.ndarray, hb: np.ndarray):
@@ -501,6 +501,7 @@ def _box_lookup(grid: np.ndarray, a: np.ndarray, b: np.ndarray, ha: np.ndarray, 
 
 
 def _draw_tag(
+    panels,
     tag,
     family: str,
     margin_modules: float,
@@ -540,7 +541,10 @@ def _draw_tag(
     ext_a = np.abs(a_u) + np.abs(a_v)  # footprint extent of one pixel, in modules
     ext_b = np.abs(b_u) + np.abs(b_v)
     finite = np.isfinite(t) & np.isfinite(ext_a) & np.isfinite(ext_b)
-    visible = finite & (t < depth[v0:v1, u0:u1])
+    occluder = depth[v0:v1, u0:u1]
+    if panels:
+        occluder = np.minimum(occluder, _panel_depth(panels, camera_T_map, n_norm))
+    visible = finite & (t < occluder)
     if not visible.any():
         return
     # Decide per pixel with a slightly enlarged footprint: uniform pixels take
