@@ -87,8 +87,11 @@ class DetectorConfig:
     ``max(1, min(width / 640, height / 360))``: the quad search always sees
     about 640 x 360 pixels of the same field of view, so the smallest tag found
     is the same angular size at any resolution (about 20 px at 1280 x 720).
-    ``threshold_window`` is the adaptive-threshold window (odd, pixels of the
-    decimated image). ``decode_rejected`` decodes the quads cv2.aruco could
+    ``threshold_windows`` are the smallest and largest adaptive-threshold
+    windows (odd, pixels of the decimated image; cv2.aruco thresholds once
+    for each, so two windows cost about twice one: (5, 9) keeps recall at or
+    above cv2.aruco's three default windows on the simulated tanks and the
+    real photos). ``decode_rejected`` decodes the quads cv2.aruco could
     not read in the small image again at full resolution (keeps small tags
     when decimating).
     """
@@ -99,7 +102,7 @@ class DetectorConfig:
     max_reprojection_px: float = 2.0
     refine: str = "edge"
     decimate: float = 0.0
-    threshold_window: int = 5
+    threshold_windows: tuple[int, int] = (5, 9)
     decode_rejected: bool = True
     edge_profiles: int = 16
     edge_iterations: int = 3
@@ -109,9 +112,15 @@ class DetectorConfig:
             raise DetectionError(f"refine must be one of {REFINE_MODES}, got {self.refine!r}")
         if not (self.decimate == 0.0 or 1.0 <= self.decimate <= 8.0):
             raise DetectionError(f"decimate must be 0 (auto) or in [1, 8], got {self.decimate!r}")
-        if self.threshold_window < 3 or self.threshold_window % 2 == 0:
+        windows = self.threshold_windows
+        if not (
+            isinstance(windows, tuple)
+            and len(windows) == 2
+            and all(isinstance(w, int) and w >= 3 and w % 2 == 1 for w in windows)
+            and windows[0] <= windows[1]
+        ):
             raise DetectionError(
-                f"threshold_window must be odd and >= 3, got {self.threshold_window!r}"
+                f"threshold_windows must be two odd integers >= 3, smallest first, got {windows!r}"
             )
         if self.edge_profiles < 4 or self.edge_iterations < 1:
             raise DetectionError("edge_profiles must be >= 4 and edge_iterations >= 1")
@@ -238,9 +247,11 @@ class Detector:
             params = cv2.aruco.DetectorParameters()
             params.markerBorderBits = self.spec.border_bits
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-            params.adaptiveThreshWinSizeMin = c.threshold_window
-            params.adaptiveThreshWinSizeMax = c.threshold_window
-            params.adaptiveThreshWinSizeStep = 10
+            params.adaptiveThreshWinSizeMin = c.threshold_windows[0]
+            params.adaptiveThreshWinSizeMax = c.threshold_windows[1]
+            params.adaptiveThreshWinSizeStep = max(
+                c.threshold_windows[1] - c.threshold_windows[0], 1
+            )
             # smallest quad searched: a little under min_side_px (at most 10 px) at
             # full resolution, so that larger min_side_px values are counted by the gate
             min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
