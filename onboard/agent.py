@@ -560,6 +560,7 @@ def open_agent(
             sim_seed=settings.sim_seed,
             sim_fps=settings.sim_fps,
             read_timeout=settings.stall_timeout,
+            sim_size=(settings.sim_width, settings.sim_height),
         )
     if isinstance(camera, OpenCVCamera) and camera_model is None:
         raise SettingsError(f"source {settings.source}: a live camera needs --camera camera.json")

@@ -300,8 +300,11 @@ class SimCamera(Camera):
         fps: float = 10.0,
         realtime: bool = True,
         camera: CameraModel | None = None,
+        width: int | None = None,
+        height: int | None = None,
     ) -> None:
         self.scene_name = scene
+        self.size = (width, height)
         self.seed = seed
         self.fps = fps
         self.realtime = realtime
@@ -322,10 +325,13 @@ class SimCamera(Camera):
 
         try:
             scene = get_scene(self.scene_name)
-            rig = SimRig(scene, self.seed, camera=self._camera, fps=self.fps)
+            camera = self._camera
+            if camera is None and self.size != (None, None):
+                camera = scene.camera_for(*self.size)
+            rig = SimRig(scene, self.seed, camera=camera, fps=self.fps)
         except TagdockError as exc:
             raise SourceError(str(exc)) from None
-        self.model = getattr(rig, "camera", None) or self._camera or scene.camera
+        self.model = rig.camera
         self.spec = scene.spec
         self.map_gt = scene.tag_map
         self._frames = iter(rig)
@@ -358,13 +364,17 @@ def make_camera(
     sim_fps: float = 10.0,
     open_timeout: float = 5.0,
     read_timeout: float = 5.0,
+    sim_size: tuple[int | None, int | None] = (None, None),
 ) -> Camera:
     """The camera for a ``--source`` string (see the agent's --help)."""
     text = source.strip()
     if not text:
         raise SourceError("--source is empty")
     if text.startswith("sim:"):
-        return SimCamera(text[4:], seed=sim_seed, fps=sim_fps, realtime=realtime)
+        width, height = sim_size
+        return SimCamera(
+            text[4:], seed=sim_seed, fps=sim_fps, realtime=realtime, width=width, height=height
+        )
     if text.isdigit():
         return OpenCVCamera(int(text), realtime, open_timeout, read_timeout)
     path = Path(text)

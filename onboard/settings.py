@@ -48,6 +48,8 @@ class Settings(BaseModel):
     tag_family: str = "tag36h11"
     sim_seed: int = 0
     sim_fps: float = Field(10.0, gt=0)
+    sim_width: int | None = Field(None, ge=16)
+    sim_height: int | None = Field(None, ge=16)
     wait_subscriber: float = Field(0.0, ge=0)
     stall_timeout: float = Field(5.0, gt=0)
     reopen_min_s: float = Field(0.5, gt=0)
@@ -191,6 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--sim-seed", type=int, help="seed of a sim:SCENE source")
     g.add_argument("--sim-fps", type=float, help="frame rate of a sim:SCENE source")
+    g.add_argument("--sim-width", type=int, help="image width of a sim:SCENE source (scene's)")
+    g.add_argument("--sim-height", type=int, help="image height of a sim:SCENE source")
     g.add_argument(
         "--stall-timeout",
         type=float,

@@ -318,6 +318,7 @@ def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_pat
         realtime=True,
         map=dataset / "map_gt.json",
         mavlink=f"udpout:127.0.0.1:{port}",
+        record=tmp_path / "mav.mcap",
         map_heading_deg=30.0,
         camera_rpy_deg=[0.0, -10.0, 0.0],
         propagate_max_s=0.55,
@@ -367,6 +368,10 @@ def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_pat
     assert sinkings[-1] == pytest.approx(0.5, abs=1e-4)
     assert variances == sorted(variances) and variances[-1] > variances[0]
     assert listener.status[-1].mavlink.state == "ok"
+    rec = open_dataset(tmp_path / "mav.mcap")  # attitude and depth are recorded too
+    assert rec.extra["attitude"] and rec.extra["attitude"][-1]["yaw"] == pytest.approx(0.5)
+    assert {round(d["depth"], 3) for d in rec.extra["depth"]} <= {2.0, 2.5}
+    assert rec.extra["depth"][-1]["source"] == "scaled_pressure2"
 
 
 @pytest.mark.timeout(120)
@@ -483,3 +488,42 @@ def test_fast_payloads_match_the_wire_models(dataset):
         keep = {"id", "size", "range", "reprojection_error", "off_axis_deg", "side_px"}
         assert a.model_dump(include=keep) == pytest.approx(b.model_dump(include=keep))
         assert a.corners == b.corners
+
+
+@pytest.mark.timeout(120)
+def test_sim_source_is_recorded_with_its_ground_truth(listener, tmp_path):
+    from tagdock.sim import get_scene
+    from tagdock.tagmap import save_map
+
+    scene = get_scene("tank_corner")
+    save_map(scene.tag_map, tmp_path / "true.json")
+    values = agent_values(
+        listener,
+        tmp_path,
+        source="sim:tank_corner",
+        sim_width=640,
+        sim_height=360,
+        realtime=False,
+        max_frames=4,
+        map=tmp_path / "true.json",
+        record=tmp_path / "sim.mcap",
+        record_image_rate=float("inf"),
+    )
+    with AgentThread(**values) as agent:
+        assert agent.join() == 0
+    rec = open_dataset(tmp_path / "sim.mcap")
+    assert rec.camera == scene.camera_for(640, 360)
+    assert [f.stamp for f in rec.frames] == pytest.approx([0.0, 0.1, 0.2, 0.3])
+    assert len(rec.groundtruth) == 4 and rec.map_gt.ids == scene.tag_map.ids
+    truth = dict(rec.groundtruth)
+    fixes = [PoseMsg.model_validate(p) for p in rec.extra["poses"] if p["status"] == "fix"]
+    assert len(fixes) >= 3
+    for pose in fixes:
+        assert np.linalg.norm(pose.map_T_camera()[:3, 3] - truth[pose.stamp][:3, 3]) < 0.03
+
+
+def test_the_example_config_is_valid(capsys):
+    assert main(["--config", str(ROOT / "docs" / "agent.example.toml"), "--print-config"]) == 0
+    data = tomllib.loads(capsys.readouterr().out)
+    assert data["mavlink"] == "udpout:127.0.0.1:14660"
+    assert data["camera_rpy_deg"] == [0.0, -15.0, 0.0]

@@ -175,3 +175,22 @@ def test_grabber_reopens_a_dataset_that_vanishes_and_returns(tmp_path):
             assert grabber.get(timeout=0.1) is None
         assert grabber.ended and grabber.state.state == "ended"
     assert [f.stamp for f in got] == stamps  # nothing lost, nothing repeated
+
+
+def test_sim_camera_renders_the_scene_with_ground_truth():
+    from tagdock.sim import get_scene
+
+    scene = get_scene("tank_corner")
+    camera = make_camera("sim:tank_corner", realtime=True, sim_fps=20.0, sim_size=(320, 180))
+    with camera:
+        assert camera.model == scene.camera_for(320, 180)
+        assert camera.spec == scene.spec and camera.map_gt.ids == scene.tag_map.ids
+        start = time.monotonic()
+        frames = [camera.read() for _ in range(3)]
+        elapsed = time.monotonic() - start
+    assert [f.stamp for f in frames] == pytest.approx([0.0, 0.05, 0.1])
+    assert frames[0].image.shape[:2] == (180, 320)
+    assert all(f.map_T_camera.shape == (4, 4) for f in frames)
+    assert elapsed >= 0.09  # paced at 20 fps
+    with pytest.raises(SourceError, match="nowhere"):
+        make_camera("sim:nowhere").connect()
