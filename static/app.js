@@ -134,7 +134,10 @@ function onPose(msg) {
   if (msg.vehicle !== state.vehicle) return;
   const p = msg.pose;
   state.lastPoseAt = performance.now();
-  window.tagdockLastPose = { frame: p.frame, stamp: p.stamp, received: msg.received, shown: Date.now() / 1000 };
+  // For latency checks (tests, bench): when each pose reached the page.
+  const log = (window.tagdockPoseLog = window.tagdockPoseLog || []);
+  log.push({ frame: p.frame, stamp: p.stamp, received: msg.received, shown: Date.now() / 1000 });
+  if (log.length > 500) log.shift();
   renderPose(p);
   const kind = p.status === "fix" ? "fix" : p.propagated ? "propagated" : p.reason || "unknown";
   state.timeline.push({ t: performance.now() / 1000, kind });
@@ -370,6 +373,30 @@ async function refreshVersions() {
   }
 }
 
+async function prefillPlots() {
+  // The recent history the server kept, so the plots are not empty on load.
+  let history;
+  try {
+    history = await api("GET", "/api/live");
+  } catch (_e) {
+    return;
+  }
+  if (!history.length) return;
+  const nowS = performance.now() / 1000;
+  const lastStamp = history[history.length - 1].stamp;
+  for (const h of history) {
+    if (h.t === "d") {
+      state.tags.push({ frame: h.frame, n: h.tags });
+    } else {
+      const kind = h.status === "fix" ? "fix" : h.propagated ? "propagated" : h.reason || "unknown";
+      state.timeline.push({ t: nowS - (lastStamp - h.stamp), kind });
+    }
+  }
+  state.tags.splice(0, Math.max(0, state.tags.length - HISTORY));
+  state.timeline = state.timeline.filter((e) => e.t >= nowS - TIMELINE_S);
+  state.dirty = true;
+}
+
 // --- start -------------------------------------------------------------------
 
 function start() {
@@ -378,6 +405,7 @@ function start() {
   $("remap").addEventListener("click", startRemap);
   $("upload").addEventListener("click", uploadMap);
   drawLegend();
+  prefillPlots();
   refreshStatus();
   refreshVersions();
   connectEvents();

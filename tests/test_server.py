@@ -86,6 +86,20 @@ class VehiclePeer:
         assert len(self.maps) >= count, f"got {len(self.maps)} maps, wanted {count}"
         return self.maps[count - 1]
 
+    def wait_version(self, version: int, timeout: float = 20.0) -> dict:
+        """The first received map whose ``metadata.version`` is ``version``."""
+
+        def find():
+            return next(
+                (m for m in self.maps if m.get("metadata", {}).get("version") == version), None
+            )
+
+        return wait_for(find, timeout=timeout, what=f"map version {version} at the vehicle")
+
+    def reported_version(self) -> int | None:
+        """What the agent would report: the version of the last map it received."""
+        return self.maps[-1].get("metadata", {}).get("version") if self.maps else None
+
     def alive(self) -> None:
         self.token = self.session.liveliness().declare_token(f"tagdock/{self.vehicle}/alive")
 

@@ -211,8 +211,24 @@ class Viewer:
             margin = tag_margin_scale(tag_map.family)
             for tag_id in tag_map.ids:
                 self.tag_nodes[tag_id] = self._add_tag(tag_map, tag_map[tag_id], margin)
+        self._frame_camera(tag_map)
         label = f"map v{version}" if version is not None else "map"
         self.status_md.content = f"**{label}**: {len(tag_map)} tags"
+
+    def _frame_camera(self, tag_map: TagMap) -> None:
+        """Point new clients' camera at the map, from above and in front of the tags."""
+        if not len(tag_map):
+            return
+        positions = np.array([tag_map[i].position for i in tag_map.ids])
+        normals = np.array([tag_map[i].map_T_tag[:3, 2] for i in tag_map.ids])
+        centre = positions.mean(axis=0)
+        extent = max(float(np.ptp(positions, axis=0).max()), 0.5)
+        facing = normals.mean(axis=0)
+        facing = facing / np.linalg.norm(facing) if np.linalg.norm(facing) > 1e-6 else np.ones(3)
+        eye = centre + 1.6 * extent * facing + np.array([0.0, 0.0, 0.8 * extent])
+        self.server.initial_camera.position = tuple(float(v) for v in eye)
+        self.server.initial_camera.look_at = tuple(float(v) for v in centre)
+        self.server.initial_camera.up = (0.0, 0.0, 1.0)
 
     def _add_tag(self, tag_map: TagMap, tag: Tag, margin: float) -> dict[str, object]:
         scene = self.server.scene

@@ -1,0 +1,172 @@
+"""The operator dashboard in real headless Chromium (Debian's package) via
+Playwright: it loads, shows live status from a real Zenoh vehicle peer, runs a
+remap from its button to completion, and uploads a good and a bad map."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from test_server import GOOD_MAP, VehiclePeer, feed_dataset, make_settings, topside_server, wait_for
+
+from tagdock.messages import PoseMsg, encode
+from topside.server import free_port
+
+CHROMIUM = Path("/usr/bin/chromium")
+LAUNCH_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--no-first-run",
+]
+
+pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not CHROMIUM.exists():
+        pytest.skip("Debian's chromium is not installed (apt-get install -y chromium)")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=LAUNCH_ARGS)
+        yield b
+        b.close()
+
+
+class PoseStream:
+    """Publishes one pose every 50 ms (fixes, and every 10th frame a dropout)."""
+
+    def __init__(self, vehicle: VehiclePeer) -> None:
+        self.vehicle = vehicle
+        self.stop = threading.Event()
+        self.frame = 0
+        self.thread = threading.Thread(target=self.run, daemon=True)
+
+    def run(self) -> None:
+        while not self.stop.wait(0.05):
+            self.frame += 1
+            fix = self.frame % 10 != 0
+            self.vehicle.put(
+                "pose",
+                encode(
+                    PoseMsg(
+                        stamp=time.time(),
+                        frame=self.frame,
+                        status="fix" if fix else "dropout",
+                        position=[0.01 * self.frame, 0.5, 1.0] if fix else None,
+                        quaternion_xyzw=[0.0, 0.0, 0.0, 1.0] if fix else None,
+                        tags_used=[1, 2] if fix else [],
+                        reason=None if fix else "no_tags",
+                    )
+                ),
+            )
+            if self.frame % 10 == 1:
+                self.vehicle.status(
+                    fps=19.5, latency_ms=42.0, map_version=self.vehicle.reported_version()
+                )
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        self.thread.join(timeout=5)
+
+
+def test_dashboard_live_status_remap_and_uploads(browser, tmp_path, sim_dataset):
+    settings = make_settings(tmp_path / "data", viewer=True, viewer_port=free_port())
+    with topside_server(settings) as (srv, c):
+        vehicle = VehiclePeer(settings.listen[0])
+        vehicle.alive()
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        try:
+            with PoseStream(vehicle) as stream:
+                page.goto(srv.url + "/")
+                assert page.title() == "tagdock topside"
+                # live status: vehicle alive, fps from its status, poses arriving
+                page.wait_for_function(
+                    "document.querySelector('[data-testid=vehicle-state]').textContent"
+                    ".includes('alive')",
+                    timeout=15000,
+                )
+                page.wait_for_function(
+                    "document.querySelector('[data-testid=fps]').textContent === '19.5'",
+                    timeout=15000,
+                )
+                first = int(page.text_content("[data-testid=frames]"))
+                frames_js = "Number(document.querySelector('[data-testid=frames]').textContent)"
+                page.wait_for_function(
+                    f"{frames_js} > {first + 5}",
+                    timeout=15000,
+                )
+                assert page.text_content("[data-testid=latency]") == "42.0"
+                page.wait_for_function("(window.tagdockPoseLog || []).length > 10", timeout=10000)
+                log = page.evaluate("window.tagdockPoseLog")
+                frames = [e["frame"] for e in log]
+                assert frames == sorted(frames) and len(set(frames)) == len(frames)
+                assert page.get_attribute("[data-testid=viewer]", "src").endswith(
+                    f":{settings.viewer_port}/"
+                )
+
+                # upload a bad map, then a good one
+                bad = tmp_path / "bad.json"
+                broken = json.loads(json.dumps(GOOD_MAP))
+                broken["tags"][0]["size"] = -0.15
+                bad.write_text(json.dumps(broken))
+                page.set_input_files("[data-testid=map-file]", str(bad))
+                page.click("[data-testid=upload-button]")
+                page.wait_for_selector("[data-testid=upload-result].error", timeout=10000)
+                assert "tags[0].size" in page.text_content("[data-testid=upload-result]")
+                assert c.get("/api/maps").json() == []
+                good = tmp_path / "good.json"
+                good.write_text(json.dumps(GOOD_MAP, indent=2))
+                page.set_input_files("[data-testid=map-file]", str(good))
+                page.click("[data-testid=upload-button]")
+                page.wait_for_selector("[data-testid=upload-result].success", timeout=10000)
+                assert "version 1" in page.text_content("[data-testid=upload-result]")
+                assert c.get("/api/map").text == good.read_text()
+                vehicle.wait_version(1)
+                page.wait_for_selector("[data-testid=versions] tr[data-version='1'].current")
+
+                # remap from the button, on detections of a simulated run
+                n = feed_dataset(vehicle, sim_dataset("tank_corner", 150, seed=3))
+                wait_for(
+                    lambda: c.get("/api/status").json()["counts"]["detections"] == n,
+                    what="detections stored",
+                )
+                wait_for(lambda: srv.topside.store.get_camera("rov"), what="camera stored")
+                page.click("[data-testid=remap-button]")
+                page.wait_for_selector("[data-testid=remap-state].success", timeout=240000)
+                text = page.text_content("[data-testid=remap-state]")
+                assert "map v2" in text, text
+                vehicle.wait_version(2)
+                page.wait_for_selector("[data-testid=versions] tr[data-version='2'].current")
+                page.wait_for_function(
+                    "document.querySelector('[data-testid=map-state]').textContent.includes('v2')",
+                    timeout=10000,
+                )
+
+                # send the uploaded version back to the vehicle
+                page.click(
+                    "[data-testid=versions] tr[data-version='1'] [data-testid=publish-version]"
+                )
+                page.wait_for_selector("[data-testid=versions] tr[data-version='1'].current")
+                wait_for(lambda: vehicle.reported_version() == 1, what="version 1 sent back")
+                time.sleep(1.0)  # let the 3-D view draw
+                shot = tmp_path / "dashboard.png"
+                page.screenshot(path=str(shot))
+                out = Path(__file__).resolve().parents[1] / "bench" / "out"
+                if out.is_dir():
+                    shutil.copy(shot, out / "dashboard.png")
+                assert stream.frame > 20
+        finally:
+            page.close()
+            vehicle.close()

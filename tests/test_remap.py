@@ -1,0 +1,158 @@
+"""Remap jobs: the real GTSAM mapper in a real worker process over detections of a
+simulated run, checked against the simulator's true map; failures say why."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tagdock.dataset import open_dataset
+from tagdock.detect import Detector
+from tagdock.evaluate import map_error
+from tagdock.messages import DetectionsMsg
+from tagdock.tagmap import loads_map
+from topside.remap import RemapJobs, jsonable
+from topside.store import Store
+
+CAMERA = {
+    "model": "pinhole",
+    "width": 640,
+    "height": 480,
+    "fx": 500.0,
+    "fy": 500.0,
+    "cx": 319.5,
+    "cy": 239.5,
+    "distortion": [0.0, 0.0, 0.0, 0.0, 0.0],
+}
+
+
+def wait_state(jobs: RemapJobs, job: str, timeout: float = 240.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        info = jobs.get(job)
+        if info.state in ("done", "failed"):
+            return info
+        time.sleep(0.05)
+    raise AssertionError(f"job {job} did not finish")
+
+
+@pytest.fixture(scope="module")
+def sim_detections(sim_dataset):
+    path = sim_dataset("tank_corner", 150, seed=3)
+    ds = open_dataset(path)
+    detector = Detector(ds.camera, ds.spec)
+    frames = [
+        DetectionsMsg.from_detections(f.stamp, f.index, detector.detect(f.image).tags)
+        for f in ds.iter_frames()
+    ]
+    return ds, frames
+
+
+@pytest.mark.slow
+def test_remap_job_builds_an_accurate_map_in_a_worker_process(tmp_path, sim_detections):
+    ds, frames = sim_detections
+    done, updates = [], []
+    with Store(tmp_path / "db.sqlite") as store:
+        for msg in frames:
+            store.writer.put_detections("rov", msg)
+        jobs = RemapJobs(store, on_done=done.append, on_update=updates.append)
+        try:
+            job = jobs.submit(
+                "rov",
+                publish=False,
+                camera=ds.camera.to_json_dict(),
+                prior_body=None,
+                prior_version=None,
+            )
+            assert jobs.get(job).state in ("queued", "running")
+            pids = set()
+            while jobs.get(job).state not in ("done", "failed"):
+                if jobs._process is not None:
+                    pids.add(jobs._process.pid)
+                time.sleep(0.02)
+            info = jobs.get(job)
+        finally:
+            jobs.close()
+        assert info.state == "done", info.error
+        assert pids and os.getpid() not in pids  # it ran in another process
+        progress = [u.progress for u in updates if u.job == job]
+        assert progress == sorted(progress) and progress[-1] == 1.0 and len(set(progress)) > 3
+        assert info.report["frames"] == sum(1 for f in frames if f.tags)
+        assert info.report["published"] is False
+        stored = store.get_map(info.map_version)
+        assert stored.info.source == "remap" and store.current_version() is None
+        built = loads_map(stored.body)
+        acc = map_error(built, ds.map_gt)
+        assert not acc.missing or len(acc.ids) >= len(ds.map_gt) - 1
+        assert float(np.max(acc.position_errors)) < 0.02, acc.position_errors
+        assert float(np.max(acc.rotation_errors_deg)) < 2.0, acc.rotation_errors_deg
+        assert built.extra["metadata"]["source"] == "remap"
+        assert done[0].version == info.map_version and done[0].body == stored.body
+        # the job's outcome survives a restart of the job manager
+        again = RemapJobs(store)
+        try:
+            assert again.get(job).map_version == info.map_version
+        finally:
+            again.close()
+
+
+def test_failing_jobs_say_why(tmp_path):
+    with Store(tmp_path / "db.sqlite") as store:
+        jobs = RemapJobs(store)
+        try:
+            no_camera = jobs.submit("rov", True, None, None, None)
+            no_data = jobs.submit("rov", True, CAMERA, None, None)
+            bad_camera = jobs.submit("rov", True, {**CAMERA, "fx": -1.0}, None, None)
+            bad_prior = jobs.submit("rov", True, CAMERA, b'{"format": "x"}', 3)
+            assert "camera model" in wait_state(jobs, no_camera).error
+            assert "no detections" in wait_state(jobs, no_data).error
+            assert "fx" in wait_state(jobs, bad_camera).error
+            assert "format" in wait_state(jobs, bad_prior).error
+            assert store.list_maps() == []
+        finally:
+            jobs.close()
+
+
+@pytest.mark.slow
+def test_a_killed_worker_fails_the_job_and_the_next_one_runs(tmp_path, sim_detections):
+    ds, frames = sim_detections
+    with Store(tmp_path / "db.sqlite") as store:
+        for msg in frames:
+            store.writer.put_detections("rov", msg)
+        jobs = RemapJobs(store)
+        try:
+            job = jobs.submit("rov", True, ds.camera.to_json_dict(), None, None)
+            deadline = time.monotonic() + 60
+            while jobs._process is None or jobs._process.pid is None:
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            os.kill(jobs._process.pid, signal.SIGKILL)
+            info = wait_state(jobs, job)
+            assert info.state == "failed" and "died" in info.error
+            nxt = jobs.submit("rov", True, None, None, None)
+            assert wait_state(jobs, nxt).state == "failed"  # the queue still runs
+        finally:
+            jobs.close()
+        restarted = RemapJobs(store)
+        try:
+            assert restarted.get(job).state == "failed"
+        finally:
+            restarted.close()
+
+
+def test_jsonable_reports():
+    from dataclasses import dataclass
+
+    @dataclass
+    class R:
+        a: np.ndarray
+        b: float
+
+    assert jsonable(R(np.eye(2), 1.5)) == {"a": [[1.0, 0.0], [0.0, 1.0]], "b": 1.5}
+    assert jsonable({"x": np.float64(2.0), "t": threading}) == {"x": 2.0, "t": str(threading)}
+    assert jsonable(3) == 3
