@@ -121,8 +121,11 @@ def test_tag_textures_equal_the_reference_images():
 # --------------------------------------------------------------------------- geometry
 
 
+FISHEYE = CameraModel(160, 120, 75.0, 75.0, 79.5, 59.5, (0.05, -0.01, 0.002, -0.0005), "fisheye")
+
+
 def test_ray_grid_reprojects_to_pixel_centres():
-    for camera in (DISTORTED, get_scene("tank_corner").camera_for(320, 180)):
+    for camera in (DISTORTED, FISHEYE, get_scene("tank_corner").camera_for(320, 180)):
         rays = ray_grid(camera)
         u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
         back = camera.distort_normalized(rays.normalized.reshape(-1, 2))
@@ -271,6 +274,34 @@ def test_full_look_still_detects():
 
 
 # --------------------------------------------------------------------------- trajectories
+
+
+def test_look_at_is_an_opencv_camera_with_level_x():
+    from tagdock.sim.trajectory import look_at
+
+    position, target = np.array([2.0, 1.0, 1.2]), np.array([0.0, 0.5, 0.3])
+    T = look_at(position, target)
+    forward = (target - position) / np.linalg.norm(target - position)
+    assert np.allclose(T[:3, 2], forward)  # z forward
+    assert abs(T[2, 0]) < 1e-12  # x right, level
+    assert T[2, 1] < 0  # y down (the image's v grows toward the floor)
+    assert np.allclose(T[:3, 3], position)
+    rolled = look_at(position, target, roll=math.radians(5.0))
+    assert math.degrees(math.asin(abs(rolled[2, 0]))) == pytest.approx(5.0, abs=0.5)
+    # a point right of the gaze projects right of the principal point
+    right = invert(T) @ np.append(target + 0.1 * T[:3, 0], 1.0)
+    assert SMALL.project(right[:3])[0, 0] > SMALL.cx
+
+
+def test_camera_for_keeps_the_lens():
+    scene = get_scene("tank_corner")
+    small = scene.camera_for(640, 360)
+    assert (small.width, small.height) == (640, 360)
+    assert small.fx == pytest.approx(scene.camera.fx / 2)
+    assert small.distortion == scene.camera.distortion
+    assert small.cx - (640 - 1) / 2 == pytest.approx((scene.camera.cx - (1280 - 1) / 2) / 2)
+    assert scene.camera_for() is scene.camera
+    assert scene.camera_for(640, 480).height == 480
 
 
 def _counts(name: str, frames: int = 120, seed: int = 0) -> np.ndarray:
