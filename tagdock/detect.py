@@ -69,6 +69,8 @@ REFINE_MODES = ("edge", "subpix", "none")
 # 0.45 pixel (of the image they were found in) inside the true edge (measured
 # on exact synthetic tags); the edge fit starts from quads moved out by this.
 QUAD_SHRINK_PX = 0.45
+# the edge fit stops early once no corner moves more than this (pixels)
+CONVERGED_PX = 0.01
 # at most this many undecoded quads per frame are re-read at full resolution
 MAX_UNREAD_QUADS = 200
 
@@ -590,7 +592,7 @@ def refine_edges(
     black-to-white transition where the profile crosses halfway between its
     end levels. For a straight edge, any symmetric blur and a window centred
     on the edge this is exact, so the windows are re-centred on the fit,
-    ``iterations`` times; the levels are local, which keeps it unbiased in
+    up to ``iterations`` times; the levels are local, which keeps it unbiased in
     haze. Each side is a weighted total-least-squares line (in undistorted
     normalized coordinates when ``camera`` has distortion, since only there
     are edges straight; pass a :class:`LensTable` to reuse its table);
@@ -674,8 +676,8 @@ def refine_edges(
         edge = centres + normal[:, None] * offset[..., None]  # (S, P, 2) pixels
         if lens is not None:
             edge = lens.undistort(edge.reshape(-1, 2)).reshape(edge.shape) * scale
-        last = iteration == iterations - 1
-        lines = _fit_lines(edge, np.where(usable, contrast, 0.0), robust=last).reshape(k, 4, 3)
+        lines = _fit_lines(edge, np.where(usable, contrast, 0.0), robust=iteration >= 1)
+        lines = lines.reshape(k, 4, 3)
         enough = np.all(usable.sum(axis=1).reshape(k, 4) >= min_points, axis=1)
         new_line = _intersect(lines)  # (K, 4, 2)
         finite = np.all(np.isfinite(new_line), axis=(1, 2))
@@ -684,8 +686,11 @@ def refine_edges(
         moved = np.abs(new_corners - quads).max(axis=(1, 2))
         limit = np.maximum(2.0 * initial_error_px + 1.0, 0.2 * length.reshape(k, 4).mean(axis=1))
         ok &= enough & finite & (moved < limit)
+        change = np.abs(new_corners - corners)[ok].max(initial=0.0)
         corners = np.where(ok[:, None, None], new_corners, corners)
         line_corners = np.where(ok[:, None, None], new_line, line_corners)
+        if iteration >= 1 and change < CONVERGED_PX:
+            break
     return np.where(ok[:, None, None], corners, quads), ok
 
 
