@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import queue
+import re
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -151,8 +152,9 @@ class OpenCVCamera(Camera):
             cv2.CAP_PROP_READ_TIMEOUT_MSEC,
             int(self.read_timeout * 1000),
         ]
-        if isinstance(target, int) or target.startswith("/dev/video"):
-            cap = cv2.VideoCapture(target, cv2.CAP_V4L2, params)
+        device = _v4l2_index(target)
+        if device is not None:
+            cap = cv2.VideoCapture(device, cv2.CAP_V4L2, params)
         else:
             if target.lower().endswith(".sdp"):
                 os.environ.setdefault("OPENCV_FFMPEG_CAPTURE_OPTIONS", SDP_FFMPEG_OPTIONS)
@@ -193,6 +195,17 @@ class OpenCVCamera(Camera):
         if self._cap is not None:
             self._cap.release()
             self._cap = None
+
+
+def _v4l2_index(target: int | str) -> int | None:
+    """The V4L2 index of ``0`` or ``/dev/videoN`` (symlinks such as /dev/v4l/by-id/...
+    resolved), else None."""
+    if isinstance(target, int):
+        return target
+    if not target.startswith("/dev/"):
+        return None
+    match = re.fullmatch(r"/dev/video(\d+)", os.path.realpath(target))
+    return int(match.group(1)) if match else None
 
 
 class DatasetCamera(Camera):

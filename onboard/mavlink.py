@@ -511,6 +511,14 @@ class MavlinkBridge:
                 msg = self._conn.recv_match(blocking=True, timeout=0.05)
                 if msg is not None:
                     self._handle(msg)
+            except ModuleNotFoundError as exc:  # pymavlink opens serial ports with pyserial
+                detail = f"{self.url}: serial links need pyserial ({exc})"
+                log.warning("mavlink %s (retrying in %.0f s)", detail, self.reconnect_s)
+                with self._lock:
+                    self._state = LinkState(state="down", detail=detail)
+                self._close()
+                self.reconnects += 1
+                self._stop.wait(self.reconnect_s)
             except Exception as exc:  # pymavlink raises many types; the link must survive
                 log.warning(
                     "mavlink %s: %s (reconnecting in %.0f s)", self.url, exc, self.reconnect_s
