@@ -361,22 +361,173 @@ def _run_tags(args: argparse.Namespace) -> int:
 # --- tagdock map (owned by the mapping module) -------------------------------
 
 
+# MappingConfig's defaults, repeated so that building the parser never imports GTSAM
+# (tests/test_mapping.py checks they agree).
+MAP_DEFAULTS = {
+    "factors": "corners",
+    "robust": "huber",
+    "robust_k": 3.0,
+    "corner_sigma_px": 0.5,
+    "reject_px": 3.0,
+    "keyframe_translation": 0.05,
+    "keyframe_rotation_deg": 5.0,
+}
+
+
 def _add_map(sub: argparse._SubParsersAction) -> None:
+    c = argparse.Namespace(**MAP_DEFAULTS)
     p = sub.add_parser(
         "map",
         help="build the tag map of a dataset with GTSAM",
         description="Build the tag map from the detections of DATASET with a GTSAM factor "
-        "graph over camera and tag poses.",
+        "graph over camera and tag poses (batch Levenberg-Marquardt), with each tag's 6x6 "
+        "covariance from the marginals and its observation count. Frames that see two tags "
+        "or more and show a new tag or a new viewpoint become keyframes. Tags seen only alone, "
+        "or not connected to the anchor, are listed in the summary and left out of the map.",
     )
     p.add_argument("dataset", metavar="DATASET", help="a dataset folder or .mcap recording")
     p.add_argument("--out", required=True, metavar="MAP.json", help="where to write the map")
+    p.add_argument(
+        "--anchor",
+        type=int,
+        metavar="ID",
+        help="the tag that defines the map frame (its pose is the identity); default: the "
+        "lowest id seen together with another tag",
+    )
+    p.add_argument(
+        "--prior",
+        metavar="MAP.json",
+        help="a surveyed or earlier map: its tags hold the map frame, each with its "
+        "covariance (1 mm / 0.1 degree when it has none); its unseen tags are kept",
+    )
+    p.add_argument(
+        "--factors",
+        choices=("pose", "corners", "range"),
+        default=c.factors,
+        help="measurement per detection: 'corners' the four corner projections (most "
+        "accurate), 'pose' the single-tag relative pose with a covariance propagated from "
+        "corner noise (faster), 'range' the seed study's range-only factors "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--robust",
+        choices=("huber", "cauchy", "none"),
+        default=c.robust,
+        help="robust kernel against misdetections (default: %(default)s)",
+    )
+    p.add_argument(
+        "--robust-k",
+        type=float,
+        default=c.robust_k,
+        metavar="K",
+        help="kernel threshold in standard deviations (default: %(default)s)",
+    )
+    p.add_argument(
+        "--corner-sigma",
+        type=float,
+        default=c.corner_sigma_px,
+        metavar="PX",
+        help="corner noise, 1 sigma in pixels (default: %(default)s)",
+    )
+    p.add_argument(
+        "--reject",
+        type=float,
+        default=c.reject_px,
+        metavar="PX",
+        help="after a first solve, drop measurements reprojecting worse than this many "
+        "pixels RMS and solve again (default: %(default)s)",
+    )
+    p.add_argument(
+        "--keyframe-translation",
+        type=float,
+        default=c.keyframe_translation,
+        metavar="M",
+        help="a new keyframe after the camera moved this far (default: %(default)s m)",
+    )
+    p.add_argument(
+        "--keyframe-rotation",
+        type=float,
+        default=c.keyframe_rotation_deg,
+        metavar="DEG",
+        help="a new keyframe after the camera turned this much (default: %(default)s°)",
+    )
+    p.add_argument(
+        "--no-covariance", action="store_true", help="skip the marginals (no covariances)"
+    )
+    p.add_argument(
+        "--report", metavar="FILE.json", help="also write the full mapping report as JSON"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_detector_flags(p)
     p.set_defaults(run=_run_map)
 
 
 def _run_map(args: argparse.Namespace) -> int:
-    raise TagdockError("tagdock map is not available in this build")
+    import json
+
+    from tagdock.dataset import open_dataset
+    from tagdock.errors import MappingError
+    from tagdock.mapping import MappingConfig, build_map, dataset_frames
+    from tagdock.tagmap import load_map, save_map, write_text_atomic
+
+    dataset = open_dataset(args.dataset)
+    prior = load_map(args.prior) if args.prior else None
+    config = MappingConfig(
+        factors=args.factors,
+        anchor=args.anchor,
+        robust=args.robust,
+        robust_k=args.robust_k,
+        corner_sigma_px=args.corner_sigma,
+        reject_px=args.reject,
+        keyframe_translation=args.keyframe_translation,
+        keyframe_rotation_deg=args.keyframe_rotation,
+        family=dataset.spec.family,
+        covariances=not args.no_covariance,
+    )
+    with _progress(1000, "map", not args.no_progress) as bar:
+
+        def progress(fraction: float) -> None:
+            bar.update(max(0, round(1000 * fraction) - bar.n))
+
+        result = build_map(
+            dataset_frames(dataset, detector_config(args)), dataset.camera, config, prior, progress
+        )
+    r = result.report
+    if not r["tags_mapped"]:
+        raise MappingError("no tag could be mapped")
+    save_map(result.tag_map, args.out)
+    if args.report:
+        write_text_atomic(Path(args.report), json.dumps(r, indent=2) + "\n")
+    gauge = f"anchor tag {r['anchor']}" if r["anchor"] is not None else "the prior map"
+    rms = r["reprojection_rms_px"]
+    _say(
+        f"map ({r['factors']} factors): {len(r['tags_mapped'])} tags from {r['frames']} frames "
+        f"({r['keyframes']} keyframes, {r['measurements']} measurements), gauge {gauge}; "
+        f"reprojection RMS {rms:.3f} px, {len(r['rejected'])} rejected; "
+        f"{r['timings']['total_s']:.2f} s → {args.out}"
+    )
+    for e in r["excluded"]:
+        _say(f"  tag {e['id']} not mapped: {e['reason']} ({e['observations']} detections)")
+    if r["disconnected_groups"]:
+        groups = "; ".join(" ".join(map(str, g)) for g in r["disconnected_groups"])
+        _say(f"  groups not connected to the map: {groups}")
+    if r.get("covariance_note"):
+        _say(f"  {r['covariance_note']}")
+    if dataset.map_gt is not None:
+        from tagdock.errors import GeometryError
+        from tagdock.evaluate import map_error
+
+        try:
+            acc = map_error(result.tag_map, dataset.map_gt)
+        except GeometryError:
+            return 0
+        _say(
+            f"vs map_gt.json ({len(acc.ids)} tags, one rigid alignment): centre error mean "
+            f"{1000 * acc.position_mean:.2f} mm, max {1000 * acc.position_max:.2f} mm, "
+            f"orientation mean {acc.rotation_mean_deg:.3f}°"
+            + (f"; missing {acc.missing}" if acc.missing else "")
+        )
+    return 0
 
 
 # --- entry point ------------------------------------------------------------

@@ -1,0 +1,263 @@
+"""Mapping benchmark: map error and time per factor type, batch scaling, iSAM2 updates.
+
+Detections are synthetic by default: the simulator scenes' true maps and camera
+paths, corners projected with the scene camera plus Gaussian pixel noise, and
+IPPE per tag (what a detector with that corner noise reports). ``--dataset``
+adds rows for rendered datasets, detected from their images.
+
+    python bench/mapping.py                 # the full table (a few minutes)
+    python bench/mapping.py --quick         # smaller scaling rows
+    python bench/mapping.py --dataset DS    # plus image-based rows for DS
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+from tagdock.camera import CameraModel
+from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.errors import MappingError
+from tagdock.evaluate import map_error
+from tagdock.geometry import invert
+from tagdock.mapping import FACTORS, Mapper, MappingConfig, build_map, dataset_frames
+from tagdock.tagmap import TagMap
+
+
+def synthetic_frames(
+    camera: CameraModel,
+    tag_map: TagMap,
+    trajectory: list[tuple[float, np.ndarray]],
+    noise_px: float,
+    seed: int,
+    max_off_axis_deg: float = 75.0,
+    min_side_px: float = 12.0,
+) -> list[tuple[float, list[TagDetection]]]:
+    """What a detector with Gaussian corner noise reports along a trajectory."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for stamp, map_T_camera in trajectory:
+        camera_T_map = invert(map_T_camera)
+        tags = []
+        for tag in tag_map.tags.values():
+            camera_T_tag = camera_T_map @ tag.map_T_tag
+            pts = tag.corners_map() @ camera_T_map[:3, :3].T + camera_T_map[:3, 3]
+            if np.any(pts[:, 2] < 0.1):
+                continue
+            t = camera_T_tag[:3, 3]
+            cos = float(-camera_T_tag[:3, 2] @ t / np.linalg.norm(t))
+            if math.degrees(math.acos(np.clip(cos, -1.0, 1.0))) > max_off_axis_deg:
+                continue
+            px = camera.project(pts)
+            if px.min() < 2 or np.any(px.max(axis=0) > [camera.width - 3, camera.height - 3]):
+                continue
+            side = float(np.mean(np.linalg.norm(px - np.roll(px, 1, axis=0), axis=1)))
+            if side < min_side_px:
+                continue
+            corners = px + rng.normal(0.0, noise_px, px.shape)
+            best, alt, err, err_alt = tag_pose_ippe(corners, tag.size, camera)
+            tags.append(TagDetection(tag.id, corners, tag.size, best, alt, err, err_alt, side))
+        frames.append((stamp, tags))
+    return frames
+
+
+def _row(name: str, cells: list[str]) -> str:
+    if len(cells) == 1:
+        return f"{name:<34}  {cells[0]}"
+    return f"{name:<34}" + "".join(f"{c:>12}" for c in cells)
+
+
+def accuracy_rows(scenes: list[str], frames: int, noise_px: float) -> list[str]:
+    from tagdock.sim import get_scene
+
+    out = [
+        "Map error after one rigid alignment (synthetic detections, "
+        f"{noise_px} px corner noise, {frames} frames per scene)",
+        _row(
+            "scene / factors", ["mean mm", "max mm", "rot mean °", "mapped", "keyframes", "time s"]
+        ),
+    ]
+    for name in scenes:
+        scene = get_scene(name)
+        data = synthetic_frames(
+            scene.camera, scene.tag_map, scene.trajectory(frames, seed=0), noise_px, seed=1
+        )
+        for factors in FACTORS:
+            t0 = time.perf_counter()
+            try:
+                result = build_map(data, scene.camera, MappingConfig(factors=factors))
+            except MappingError as exc:
+                out.append(_row(f"{name} / {factors}", [f"fails: {exc}"]))
+                continue
+            dt = time.perf_counter() - t0
+            acc = map_error(result.tag_map, scene.tag_map)
+            seen = len({d.id for _, tags in data for d in tags})
+            out.append(
+                _row(
+                    f"{name} / {factors}",
+                    [
+                        f"{1000 * acc.position_mean:.2f}",
+                        f"{1000 * acc.position_max:.2f}",
+                        f"{acc.rotation_mean_deg:.3f}",
+                        f"{len(acc.ids)}/{seen}",
+                        str(result.report["keyframes"]),
+                        f"{dt:.2f}",
+                    ],
+                )
+            )
+    return out
+
+
+def dataset_rows(paths: list[str]) -> list[str]:
+    from tagdock.dataset import open_dataset
+
+    out = [
+        "Rendered datasets (detected from the images; time is mapping only)",
+        _row(
+            "dataset / factors",
+            ["mean mm", "max mm", "rot mean °", "mapped", "keyframes", "time s"],
+        ),
+    ]
+    for path in paths:
+        dataset = open_dataset(path)
+        data = list(dataset_frames(dataset))
+        for factors in FACTORS:
+            t0 = time.perf_counter()
+            config = MappingConfig(factors=factors, family=dataset.spec.family)
+            try:
+                result = build_map(data, dataset.camera, config)
+            except MappingError as exc:
+                out.append(_row(f"{os.path.basename(path.rstrip('/'))} / {factors}", [str(exc)]))
+                continue
+            dt = time.perf_counter() - t0
+            cells = ["-", "-", "-", "-", str(result.report["keyframes"]), f"{dt:.2f}"]
+            if dataset.map_gt is not None:
+                acc = map_error(result.tag_map, dataset.map_gt)
+                cells[:4] = [
+                    f"{1000 * acc.position_mean:.2f}",
+                    f"{1000 * acc.position_max:.2f}",
+                    f"{acc.rotation_mean_deg:.3f}",
+                    f"{len(acc.ids)}/{len(dataset.map_gt)}",
+                ]
+            out.append(_row(f"{os.path.basename(path.rstrip('/'))} / {factors}", cells))
+    return out
+
+
+def scaling_rows(sizes: list[int], noise_px: float) -> list[str]:
+    from tagdock.sim import get_scene
+
+    scene = get_scene("tank_large")
+    out = [
+        "Batch time, tank_large (30 tags), synthetic detections; build_map wall time, one process",
+        _row(
+            "frames / factors",
+            ["keyframes", "measures", "ingest s", "init s", "solve s", "total s"],
+        ),
+    ]
+    for n in sizes:
+        data = synthetic_frames(
+            scene.camera, scene.tag_map, scene.trajectory(n, seed=0), noise_px, seed=2
+        )
+        for factors in ("corners", "pose"):
+            result = build_map(data, scene.camera, MappingConfig(factors=factors))
+            r = result.report
+            t = r["timings"]
+            out.append(
+                _row(
+                    f"{n} / {factors}",
+                    [
+                        str(r["keyframes"]),
+                        str(r["measurements"]),
+                        f"{t['ingest_s']:.2f}",
+                        f"{t['initialize_s']:.2f}",
+                        f"{t['optimize_s'] + t['marginals_s']:.2f}",
+                        f"{t['total_s']:.2f}",
+                    ],
+                )
+            )
+    return out
+
+
+def isam_rows(frames: int, noise_px: float) -> list[str]:
+    from tagdock.sim import get_scene
+
+    scene = get_scene("tank_large")
+    data = synthetic_frames(
+        scene.camera, scene.tag_map, scene.trajectory(frames, seed=0), noise_px, seed=3
+    )
+    out = [
+        f"iSAM2 Mapper, tank_large, {frames} frames: per keyframe update",
+        _row("factors", ["updates", "p50 ms", "p95 ms", "max ms", "mean mm", "frame ms"]),
+    ]
+    for factors in ("corners", "pose"):
+        mapper = Mapper(scene.camera, MappingConfig(factors=factors))
+        t0 = time.perf_counter()
+        for stamp, tags in data:
+            mapper.add_frame(stamp, tags)
+        per_frame = (time.perf_counter() - t0) / len(data)
+        times = 1000 * np.array(mapper.update_times)
+        acc = map_error(mapper.current_map(), scene.tag_map)
+        out.append(
+            _row(
+                factors,
+                [
+                    str(len(times)),
+                    f"{np.percentile(times, 50):.2f}",
+                    f"{np.percentile(times, 95):.2f}",
+                    f"{times.max():.2f}",
+                    f"{1000 * acc.position_mean:.2f}",
+                    f"{1000 * per_frame:.2f}",
+                ],
+            )
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description="Map error and time for pose, corner and range factors side by side; "
+        "batch time for growing numbers of frames; iSAM2 per-update times."
+    )
+    parser.add_argument("--quick", action="store_true", help="scaling rows up to 5 000 frames")
+    parser.add_argument(
+        "--frames", type=int, default=600, help="frames per accuracy scene (default: 600)"
+    )
+    parser.add_argument(
+        "--noise", type=float, default=0.3, help="corner noise, pixels (default: 0.3)"
+    )
+    parser.add_argument(
+        "--dataset", action="append", default=[], help="a rendered dataset (repeatable)"
+    )
+    parser.add_argument(
+        "--skip",
+        action="append",
+        default=[],
+        choices=("accuracy", "scaling", "isam"),
+        help="leave a section out (repeatable)",
+    )
+    args = parser.parse_args(argv)
+    sections = []
+    if "accuracy" not in args.skip:
+        sections.append(
+            accuracy_rows(["tank_corner", "dock", "sparse_wall"], args.frames, args.noise)
+        )
+    if args.dataset:
+        sections.append(dataset_rows(args.dataset))
+    if "scaling" not in args.skip:
+        sizes = [1000, 5000] if args.quick else [1000, 5000, 20000]
+        sections.append(scaling_rows(sizes, args.noise))
+    if "isam" not in args.skip:
+        sections.append(isam_rows(1000 if args.quick else 2000, args.noise))
+    for rows in sections:
+        print("\n".join(rows))
+        print()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1237 @@
+"""Tag mapping with a GTSAM factor graph: build, initialize, optimize, marginals → map.
+
+Variables are Pose3: ``X(k)`` the camera pose ``map_T_camera`` of keyframe k and
+``L(id)`` the tag pose ``map_T_tag``. Every detection of a tag in a keyframe is one
+measurement, in one of three forms (``MappingConfig.factors``):
+
+- ``pose``: ``BetweenFactorPose3(X(k), L(id), camera_T_tag)`` whose 6x6
+  information is propagated from the corner noise, ``J^T J / sigma^2`` with J the
+  Jacobian of the four corner pixels with respect to the tag-frame tangent of
+  camera_T_tag (GTSAM's Pose3 order (rx, ry, rz, tx, ty, tz)); it therefore weakens
+  with range and obliquity, and an ambiguous IPPE view is weak along its flip.
+- ``corners`` (default): the four corner projections themselves,
+  ``GenericProjectionFactorCal3_S2`` on one Point3 ``P(4 id + k)`` per tag corner,
+  tied to the tag pose by ``ReferenceFrameFactorPoint3Pose3`` with the corner's
+  tag-frame coordinates held as a fixed Point3 ``C(..)``. Distortion is removed
+  from the measured pixels first, so any camera model works.
+  It is the most accurate (an ambiguous view keeps its true, two-humped
+  likelihood instead of a Gaussian around one IPPE twin) at about twice the
+  cost of ``pose``; see ``bench/mapping.py``.
+- ``range``: the seed study's range-only measurement ``RangeFactorPose3`` between
+  camera and tag centre, plus a rotation-only relative pose factor so that tag
+  orientations exist at all (range-only positions, for the side-by-side).
+
+Every measurement has a robust kernel (Huber by default). The gauge is a prior on
+an anchor tag (``map_T_tag = I``; default the lowest id seen together with another
+tag), or a prior map whose tags are held with their covariance.
+
+Initialization walks the co-visibility graph from the anchor: cameras are placed
+from tags already placed (the IPPE twin that best reprojects every placed tag),
+new tags from cameras already placed, choosing per tag the IPPE twin most
+views agree on. A frame with a single tag carries no information about the map
+(its camera pose absorbs the measurement), so only frames with two tags or more
+become keyframes; a tag seen only in single-tag views is reported, not placed.
+Tags not connected to the anchor are listed, not mapped.
+
+:func:`build_map` is the batch (Levenberg-Marquardt) path of ``tagdock map`` and of
+the topside's remapping jobs; :class:`Mapper` the incremental (iSAM2) one.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import C, L, P, X
+
+from tagdock.camera import CameraModel
+from tagdock.detect import TagDetection
+from tagdock.errors import MappingError
+from tagdock.geometry import invert, rotation_error, transform_to_rvec_tvec
+from tagdock.geometry import rvec_tvec_to_transform as _rvec_tvec_to_transform
+from tagdock.tagmap import DEFAULT_FAMILY, Tag, TagMap, tag_object_points
+
+FACTORS = ("pose", "corners", "range")
+ROBUST_KERNELS = ("huber", "cauchy", "none")
+
+# Gauge: the anchor tag is held at the identity, 1 µrad / 1 µm.
+ANCHOR_NOISE = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+# A prior map tag without a covariance: 0.1 degree and 1 mm.
+SURVEY_SIGMAS = np.array([math.radians(0.1)] * 3 + [0.001] * 3)
+# Corner mode: a tag is rigid (corner points 0.1 mm from where the tag pose puts
+# them), and its tag-frame corner coordinates are constants.
+CORNER_TIE_NOISE = gtsam.noiseModel.Isotropic.Sigma(3, 1e-4)
+CORNER_CONSTANT_NOISE = gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
+# Range mode: the translation part of the rotation-only factor carries no weight.
+RANGE_MODE_TRANSLATION_SIGMA = 1e3
+# Initialization: the clearest views of a new tag vote for its pose; a placed tag
+# reprojecting worse than the inlier bound does not refine a camera, and costs at
+# most the cap when the IPPE twins of a camera compete.
+MAX_VOTING_VIEWS = 40
+# iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
+# incremental map within half a millimetre of the batch one.
+ISAM2_RELINEARIZE_THRESHOLD = 0.002
+# Initialization: a placed tag reprojecting worse than this is not used to refine a
+# camera, and costs at most the cap when the IPPE twins compete.
+LOCALIZE_INLIER_PX = 5.0
+LOCALIZE_CAP_PX = 20.0
+
+
+@dataclass(frozen=True)
+class MappingConfig:
+    """How to build and solve the graph.
+
+    ``corner_sigma_px`` is the corner noise (1 sigma, pixels) that measurement
+    covariances are propagated from; ``robust_k`` the kernel's threshold in
+    whitened units. A frame becomes a keyframe when it sees two tags or more and
+    either a tag the last keyframe did not see, or the camera moved more than
+    ``keyframe_translation`` metres or ``keyframe_rotation_deg`` degrees since it.
+    A single-tag pose whose reprojection-error ratio (chosen / twin) exceeds
+    ``max_ambiguity`` is ambiguous. After optimizing, measurements reprojecting
+    worse than ``reject_px`` (RMS over the four corners) are rejected and the
+    graph is solved again without them.
+    """
+
+    factors: str = "corners"
+    anchor: int | None = None
+    robust: str = "huber"
+    robust_k: float = 3.0
+    corner_sigma_px: float = 0.5
+    keyframe_translation: float = 0.05
+    keyframe_rotation_deg: float = 5.0
+    max_ambiguity: float = 0.6
+    reject_px: float = 3.0
+    max_iterations: int = 100
+    family: str = DEFAULT_FAMILY
+    covariances: bool = True
+
+    @property
+    def min_tags(self) -> int:
+        """Tags a keyframe needs: 2 (one tag alone says nothing about the map), 4 for
+        range-only factors (a camera position needs 3 ranges and one to spare)."""
+        return 4 if self.factors == "range" else 2
+
+    def __post_init__(self) -> None:
+        if self.factors not in FACTORS:
+            raise MappingError(f"factors must be one of {FACTORS}, got {self.factors!r}")
+        if self.robust not in ROBUST_KERNELS:
+            raise MappingError(f"robust must be one of {ROBUST_KERNELS}, got {self.robust!r}")
+        if self.anchor is not None and (isinstance(self.anchor, bool) or self.anchor < 0):
+            raise MappingError(f"anchor must be a non-negative tag id, got {self.anchor!r}")
+        positive = {
+            "robust_k": self.robust_k,
+            "corner_sigma_px": self.corner_sigma_px,
+            "reject_px": self.reject_px,
+            "max_ambiguity": self.max_ambiguity,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise MappingError(f"{name} must be a positive number, got {value!r}")
+        for name in ("keyframe_translation", "keyframe_rotation_deg"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise MappingError(f"{name} must be a non-negative number, got {value!r}")
+        if self.max_iterations < 1:
+            raise MappingError(f"max_iterations must be at least 1, got {self.max_iterations}")
+
+
+@dataclass(frozen=True)
+class MappingResult:
+    """The map and a JSON-serialisable report of how it was made."""
+
+    tag_map: TagMap
+    report: dict[str, Any]
+
+
+@dataclass
+class _Keyframe:
+    index: int  # the k of X(k)
+    stamp: float
+    tags: dict[int, TagDetection]
+
+
+@dataclass
+class _Measurement:
+    """One detection used in the graph, with the IPPE twin chosen for it."""
+
+    keyframe: int
+    tag: int
+    detection: TagDetection
+    camera_T_tag: np.ndarray
+    information: np.ndarray | None = None  # 6x6, of camera_T_tag
+    linearize_at: np.ndarray | None = None  # where to propagate noise (default: measured)
+
+
+@dataclass
+class _Stats:
+    """What the ingested frames contained, for the report."""
+
+    frames: int = 0
+    frames_with_tags: int = 0
+    seen: Counter[int] = field(default_factory=Counter)
+    seen_multi: Counter[int] = field(default_factory=Counter)
+    single_views: Counter[int] = field(default_factory=Counter)
+    single_ambiguous: Counter[int] = field(default_factory=Counter)
+    sizes: dict[int, float] = field(default_factory=dict)
+
+    def add(self, tags: list[TagDetection], max_ambiguity: float, min_tags: int = 2) -> None:
+        self.frames += 1
+        if tags:
+            self.frames_with_tags += 1
+        for d in tags:
+            self.seen[d.id] += 1
+            self.sizes.setdefault(d.id, d.size)
+            if len(tags) >= min_tags:
+                self.seen_multi[d.id] += 1
+            else:
+                self.single_views[d.id] += 1
+                if d.ambiguity > max_ambiguity:
+                    self.single_ambiguous[d.id] += 1
+
+
+class _KeyframeSelector:
+    """Decides, frame by frame, which frames enter the graph."""
+
+    def __init__(self, config: MappingConfig) -> None:
+        self.config = config
+        self.last: dict[int, TagDetection] | None = None
+
+    def accept(self, tags: dict[int, TagDetection]) -> bool:
+        if len(tags) < self.config.min_tags:
+            return False
+        last = self.last
+        if last is None or any(i not in last for i in tags):
+            self.last = tags
+            return True
+        shared = min((i for i in tags if i in last), key=lambda i: tags[i].ambiguity)
+        last_T_now = last[shared].camera_T_tag @ invert(tags[shared].camera_T_tag)
+        moved = float(np.linalg.norm(last_T_now[:3, 3]))
+        turned = math.degrees(rotation_error(last_T_now, np.eye(4)))
+        if moved > self.config.keyframe_translation or turned > self.config.keyframe_rotation_deg:
+            self.last = tags
+            return True
+        return False
+
+
+# --- measurement models -------------------------------------------------------
+
+
+def _pixel_jacobian(camera: CameraModel, normalized: np.ndarray) -> np.ndarray:
+    """d pixel / d normalized (N, 2, 2) at normalized points (N, 2)."""
+    n = len(normalized)
+    if not camera.is_distorted:
+        out = np.zeros((n, 2, 2))
+        out[:, 0, 0] = camera.fx
+        out[:, 1, 1] = camera.fy
+        return out
+    h = 1e-6
+    steps = np.array([[h, 0.0], [-h, 0.0], [0.0, h], [0.0, -h]])
+    pts = (normalized[:, None, :] + steps[None, :, :]).reshape(-1, 2)
+    px = camera.distort_normalized(pts).reshape(n, 4, 2)
+    out = np.empty((n, 2, 2))
+    out[:, :, 0] = (px[:, 0] - px[:, 1]) / (2 * h)
+    out[:, :, 1] = (px[:, 2] - px[:, 3]) / (2 * h)
+    return out
+
+
+def corner_jacobians(
+    camera: CameraModel, camera_T_tags: np.ndarray, sizes: np.ndarray
+) -> np.ndarray:
+    """Batched :func:`corner_jacobian`: (N, 8, 6) for (N, 4, 4) poses and N sizes."""
+    camera_T_tags = np.asarray(camera_T_tags, dtype=float).reshape(-1, 4, 4)
+    sizes = np.asarray(sizes, dtype=float).reshape(-1)
+    n = len(camera_T_tags)
+    R = camera_T_tags[:, :3, :3]
+    h = sizes[:, None] / 2.0
+    corners_tag = np.zeros((n, 4, 3))
+    corners_tag[:, :, 0] = h * np.array([-1.0, 1.0, 1.0, -1.0])
+    corners_tag[:, :, 1] = h * np.array([1.0, 1.0, -1.0, -1.0])
+    p = np.einsum("nij,nkj->nki", R, corners_tag) + camera_T_tags[:, None, :3, 3]
+    if np.any(p[:, :, 2] <= 1e-9):
+        raise MappingError("a tag corner lies behind the camera")
+    # d p / d xi = [-R [c]x, R] per corner
+    cx = np.zeros((n, 4, 3, 3))
+    cx[..., 0, 1] = -corners_tag[..., 2]
+    cx[..., 0, 2] = corners_tag[..., 1]
+    cx[..., 1, 0] = corners_tag[..., 2]
+    cx[..., 1, 2] = -corners_tag[..., 0]
+    cx[..., 2, 0] = -corners_tag[..., 1]
+    cx[..., 2, 1] = corners_tag[..., 0]
+    dp = np.empty((n, 4, 3, 6))
+    dp[..., :3] = -np.einsum("nij,nkjl->nkil", R, cx)
+    dp[..., 3:] = R[:, None]
+    z = p[..., 2]
+    dn = np.zeros((n, 4, 2, 3))
+    dn[..., 0, 0] = 1.0 / z
+    dn[..., 1, 1] = 1.0 / z
+    dn[..., 0, 2] = -p[..., 0] / z**2
+    dn[..., 1, 2] = -p[..., 1] / z**2
+    du = _pixel_jacobian(camera, (p[..., :2] / z[..., None]).reshape(-1, 2)).reshape(n, 4, 2, 2)
+    return np.einsum("nkab,nkbc,nkcd->nkad", du, dn, dp).reshape(n, 8, 6)
+
+
+def corner_jacobian(camera: CameraModel, camera_T_tag: np.ndarray, size: float) -> np.ndarray:
+    """The (8, 6) Jacobian of the four corner pixels (u0, v0, u1, ...) with respect to
+    the tag-frame tangent (rx, ry, rz, tx, ty, tz) of ``camera_T_tag``, i.e. of
+    ``camera_T_tag @ Exp(xi)`` at xi = 0 (GTSAM's right perturbation of Pose3)."""
+    return corner_jacobians(camera, camera_T_tag[None], np.array([size]))[0]
+
+
+def relative_pose_informations(
+    camera: CameraModel, camera_T_tags: np.ndarray, sizes: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Batched :func:`relative_pose_information`: (N, 6, 6)."""
+    J = corner_jacobians(camera, camera_T_tags, sizes)
+    info = np.einsum("nki,nkj->nij", J, J) / sigma_px**2
+    return 0.5 * (info + np.swapaxes(info, 1, 2))
+
+
+def relative_pose_information(
+    camera: CameraModel, camera_T_tag: np.ndarray, size: float, sigma_px: float
+) -> np.ndarray:
+    """The 6x6 information ``J^T J / sigma^2`` of a single-tag pose measured from
+    four corners with isotropic pixel noise ``sigma_px``."""
+    return relative_pose_informations(camera, camera_T_tag[None], np.array([size]), sigma_px)[0]
+
+
+def _robust(config: MappingConfig, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
+    if config.robust == "huber":
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(config.robust_k), base
+        )
+    if config.robust == "cauchy":
+        return gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Cauchy.Create(config.robust_k), base
+        )
+    return base
+
+
+def _pick_twin(d: TagDetection, predicted_camera_T_tag: np.ndarray) -> np.ndarray:
+    """The IPPE solution of ``d`` nearer in rotation to a predicted camera_T_tag
+    (the larger trace of R_a^T R_p is the smaller angle)."""
+    R = predicted_camera_T_tag[:3, :3]
+    if np.sum(d.camera_T_tag_alt[:3, :3] * R) > np.sum(d.camera_T_tag[:3, :3] * R):
+        return d.camera_T_tag_alt
+    return d.camera_T_tag
+
+
+def _reprojection_rms(
+    camera: CameraModel, camera_T_tags: list[np.ndarray], detections: list[TagDetection]
+) -> np.ndarray:
+    """RMS pixel error over the four corners, per (camera_T_tag, detection) pair."""
+    if not detections:
+        return np.zeros(0)
+    pts = np.concatenate(
+        [
+            tag_object_points(d.size) @ T[:3, :3].T + T[:3, 3]
+            for T, d in zip(camera_T_tags, detections, strict=True)
+        ]
+    )
+    behind = pts[:, 2] <= 1e-9
+    pts[behind, 2] = 1e-9
+    px = camera.project(pts).reshape(-1, 4, 2)
+    measured = np.stack([d.corners for d in detections])
+    rms = np.sqrt(np.mean(np.sum((px - measured) ** 2, axis=2), axis=1))
+    rms[behind.reshape(-1, 4).any(axis=1)] = np.inf
+    return rms
+
+
+class _GraphBuilder:
+    """Turns measurements into factors of the configured kind."""
+
+    def __init__(self, camera: CameraModel, config: MappingConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self.calibration = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
+        self.pixel_noise = _robust(
+            config, gtsam.noiseModel.Isotropic.Sigma(2, config.corner_sigma_px)
+        )
+        self.size_slots: dict[float, int] = {}
+
+    def tag_values(self, tag_id: int, size: float, map_T_tag: np.ndarray) -> gtsam.Values:
+        """Initial values of a new tag (its pose, and its corners in corner mode)."""
+        values = gtsam.Values()
+        values.insert(L(tag_id), gtsam.Pose3(map_T_tag))
+        if self.config.factors == "corners":
+            for k, c in enumerate(tag_object_points(size)):
+                values.insert(P(4 * tag_id + k), map_T_tag[:3, :3] @ c + map_T_tag[:3, 3])
+        return values
+
+    def tag_factors(
+        self, tag_id: int, size: float, values: gtsam.Values
+    ) -> gtsam.NonlinearFactorGraph:
+        """Factors that come with a new tag (corner mode: rigidity ties; the corner
+        constants of a new tag size, inserted into ``values``)."""
+        graph = gtsam.NonlinearFactorGraph()
+        if self.config.factors != "corners":
+            return graph
+        if size not in self.size_slots:
+            slot = len(self.size_slots)
+            self.size_slots[size] = slot
+            for k, c in enumerate(tag_object_points(size)):
+                values.insert(C(4 * slot + k), c)
+                graph.add(gtsam.PriorFactorPoint3(C(4 * slot + k), c, CORNER_CONSTANT_NOISE))
+        slot = self.size_slots[size]
+        for k in range(4):
+            # P = map_T_tag * c (ReferenceFrameFactor: local = trans.transformFrom(global))
+            graph.add(
+                gtsam.ReferenceFrameFactorPoint3Pose3(
+                    C(4 * slot + k), L(tag_id), P(4 * tag_id + k), CORNER_TIE_NOISE
+                )
+            )
+        return graph
+
+    def prepare(self, measurements: list[_Measurement]) -> None:
+        """Propagate corner noise to every measurement lacking its information."""
+        todo = [m for m in measurements if m.information is None]
+        if not todo:
+            return
+        infos = relative_pose_informations(
+            self.camera,
+            np.stack([m.camera_T_tag if m.linearize_at is None else m.linearize_at for m in todo]),
+            np.array([m.detection.size for m in todo]),
+            self.config.corner_sigma_px,
+        )
+        for m, info in zip(todo, infos, strict=True):
+            m.information = info
+
+    def measurement_factors(self, m: _Measurement) -> list[gtsam.NonlinearFactor]:
+        d = m.detection
+        if m.information is None:
+            self.prepare([m])
+        info = m.information
+        if self.config.factors == "pose":
+            noise = _robust(self.config, gtsam.noiseModel.Gaussian.Information(info))
+            return [
+                gtsam.BetweenFactorPose3(
+                    X(m.keyframe), L(m.tag), gtsam.Pose3(m.camera_T_tag), noise
+                )
+            ]
+        if self.config.factors == "corners":
+            normalized = self.camera.undistort_pixels(d.corners)
+            ideal = normalized * [self.camera.fx, self.camera.fy] + [self.camera.cx, self.camera.cy]
+            return [
+                gtsam.GenericProjectionFactorCal3_S2(
+                    ideal[k], self.pixel_noise, X(m.keyframe), P(4 * m.tag + k), self.calibration
+                )
+                for k in range(4)
+            ]
+        # range: distance camera-tag centre, sigma from the propagated covariance
+        cov = np.linalg.inv(info)
+        R = m.camera_T_tag[:3, :3]
+        t = m.camera_T_tag[:3, 3]
+        u = t / np.linalg.norm(t)
+        sigma_range = math.sqrt(max(float(u @ R @ cov[3:, 3:] @ R.T @ u), 1e-12))
+        range_noise = _robust(self.config, gtsam.noiseModel.Isotropic.Sigma(1, sigma_range))
+        rot_sigmas = np.sqrt(np.clip(np.diag(cov)[:3], 1e-12, None))
+        rot_noise = gtsam.noiseModel.Diagonal.Sigmas(
+            np.concatenate([rot_sigmas, [RANGE_MODE_TRANSLATION_SIGMA] * 3])
+        )
+        return [
+            gtsam.RangeFactorPose3(X(m.keyframe), L(m.tag), float(np.linalg.norm(t)), range_noise),
+            gtsam.BetweenFactorPose3(
+                X(m.keyframe),
+                L(m.tag),
+                gtsam.Pose3(m.camera_T_tag),
+                _robust(self.config, rot_noise),
+            ),
+        ]
+
+
+def _gauge_factors(
+    seeds: dict[int, np.ndarray], prior: TagMap | None
+) -> gtsam.NonlinearFactorGraph:
+    graph = gtsam.NonlinearFactorGraph()
+    for tag_id, map_T_tag in seeds.items():
+        if prior is None:
+            noise = ANCHOR_NOISE
+        else:
+            cov = prior[tag_id].covariance
+            noise = (
+                gtsam.noiseModel.Diagonal.Sigmas(SURVEY_SIGMAS)
+                if cov is None
+                else gtsam.noiseModel.Gaussian.Covariance(cov + 1e-15 * np.eye(6))
+            )
+        graph.add(gtsam.PriorFactorPose3(L(tag_id), gtsam.Pose3(map_T_tag), noise))
+    return graph
+
+
+# --- initialization -------------------------------------------------------------
+
+
+def _localize_camera(
+    camera: CameraModel, kf: _Keyframe, placed: dict[int, np.ndarray]
+) -> np.ndarray | None:
+    """map_T_camera of a keyframe from the tags already placed: the IPPE twin of a
+    known tag that best reprojects every known tag, refined by one PnP when the
+    frame has several known tags."""
+    known = [d for i, d in kf.tags.items() if i in placed]
+    if not known:
+        return None
+    candidates = []
+    for d in known:
+        for T in (d.camera_T_tag, d.camera_T_tag_alt):
+            candidates.append(placed[d.id] @ invert(T))
+    best, best_err, best_rms = None, math.inf, np.zeros(0)
+    for map_T_camera in candidates:
+        camera_T_map = invert(map_T_camera)
+        rms = _reprojection_rms(camera, [camera_T_map @ placed[d.id] for d in known], known)
+        err = float(np.sum(np.minimum(rms, LOCALIZE_CAP_PX)))  # a misread tag costs the cap
+        if err < best_err:
+            best, best_err, best_rms = map_T_camera, err, rms
+    if best is None:
+        return None
+    known = [d for d, e in zip(known, best_rms, strict=True) if e < LOCALIZE_INLIER_PX]
+    if len(known) >= 2:
+        obj = np.concatenate([Tag(d.id, d.size, placed[d.id]).corners_map() for d in known])
+        img = np.concatenate([d.corners for d in known])
+        rvec, tvec = transform_to_rvec_tvec(invert(best))
+        if camera.model == "fisheye":
+            img = cv2.fisheye.undistortPoints(
+                img.reshape(-1, 1, 2), camera.K, camera.dist, P=camera.K
+            )
+            dist = None
+        else:
+            dist = camera.dist
+        ok, rvec, tvec = cv2.solvePnP(
+            obj, img.reshape(-1, 1, 2), camera.K, dist, rvec, tvec, True, cv2.SOLVEPNP_ITERATIVE
+        )
+        if ok:
+            best = invert(_rvec_tvec_to_transform(rvec, tvec))
+    return best
+
+
+def _rotation_angles(a_R: np.ndarray, b_R: np.ndarray) -> np.ndarray:
+    """Angles (M, N) between rotations a_R (M, 3, 3) and b_R (N, 3, 3)."""
+    cos = (np.einsum("mij,nij->mn", a_R, b_R) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def _choose_tag_pose(
+    views: list[tuple[np.ndarray, TagDetection]], max_ambiguity: float, need_support: bool
+) -> np.ndarray | None:
+    """map_T_tag of a new tag from its views in placed cameras: each view offers its
+    two IPPE twins; the candidate most views agree with (within 10 degrees) wins,
+    unambiguous views counting double. With ``need_support``, a tag seen in one
+    ambiguous view only is left for later (None)."""
+    if not views:
+        return None
+    if need_support and len(views) == 1 and views[0][1].ambiguity > max_ambiguity:
+        return None
+    # the clearest views vote: least ambiguous first, then the largest in the image
+    views = sorted(views, key=lambda v: (v[1].ambiguity > max_ambiguity, -v[1].side_px))
+    views = views[:MAX_VOTING_VIEWS]
+    poses, twin, view_of, weight = [], [], [], []
+    for n, (map_T_camera, d) in enumerate(views):
+        ambiguous = d.ambiguity > max_ambiguity
+        poses.append(map_T_camera @ d.camera_T_tag)
+        twin.append(0)
+        view_of.append(n)
+        weight.append(1.0 if ambiguous else 2.0)
+        if ambiguous:
+            poses.append(map_T_camera @ d.camera_T_tag_alt)
+            twin.append(1)
+            view_of.append(n)
+            weight.append(1.0)
+    stack = np.stack(poses)
+    R = stack[:, :3, :3]
+    t = stack[:, :3, 3]
+    ranges = np.array([views[n][1].range for n in view_of])
+    near = np.linalg.norm(t[:, None] - t[None, :], axis=2) < np.maximum(0.05, 0.1 * ranges)[None]
+    close = (_rotation_angles(R, R) < math.radians(10.0)) & near  # candidate x candidate
+    view_of_arr = np.array(view_of)
+    supported = np.zeros((len(poses), len(views)), dtype=bool)
+    for n in range(len(views)):
+        supported[:, n] = close[:, view_of_arr == n].any(axis=1)
+    view_weight = np.array([1.0 if d.ambiguity > max_ambiguity else 2.0 for _, d in views])
+    score = supported.astype(float) @ view_weight - 0.1 * np.array(twin)
+    return poses[int(np.argmax(score))]
+
+
+def _initialize(
+    camera: CameraModel,
+    keyframes: list[_Keyframe],
+    seeds: dict[int, np.ndarray],
+    config: MappingConfig,
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Walk the co-visibility graph from the seed tags: (cameras, tags) placed."""
+    placed = dict(seeds)
+    cameras: dict[int, np.ndarray] = {}
+    waiting = {kf.index: kf for kf in keyframes}
+    allow_ambiguous = False
+    while waiting:
+        progressed = False
+        ready = []
+        for kf in waiting.values():
+            known = [d for i, d in kf.tags.items() if i in placed]
+            if len(known) >= 2 or (
+                known and (allow_ambiguous or known[0].ambiguity <= config.max_ambiguity)
+            ):
+                ready.append(kf)
+        for kf in sorted(ready, key=lambda k: -sum(i in placed for i in k.tags)):
+            map_T_camera = _localize_camera(camera, kf, placed)
+            if map_T_camera is not None:
+                cameras[kf.index] = map_T_camera
+                del waiting[kf.index]
+                progressed = True
+        views: dict[int, list[tuple[np.ndarray, TagDetection]]] = {}
+        for kf in keyframes:
+            if kf.index in cameras:
+                for i, d in kf.tags.items():
+                    if i not in placed:
+                        views.setdefault(i, []).append((cameras[kf.index], d))
+        for tag_id, tag_views in views.items():
+            map_T_tag = _choose_tag_pose(tag_views, config.max_ambiguity, need_support=False)
+            if map_T_tag is not None:
+                placed[tag_id] = map_T_tag
+                progressed = True
+        if progressed:
+            allow_ambiguous = False
+        elif not allow_ambiguous:
+            allow_ambiguous = True
+        else:
+            break
+    return cameras, placed
+
+
+def _components(edges: Iterable[tuple[int, ...]], nodes: Iterable[int]) -> list[list[int]]:
+    parent = {n: n for n in nodes}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for group in edges:
+        group = [g for g in group if g in parent]
+        for a in group[1:]:
+            parent[find(a)] = find(group[0])
+    out: dict[int, list[int]] = {}
+    for n in parent:
+        out.setdefault(find(n), []).append(n)
+    return sorted((sorted(v) for v in out.values()), key=lambda g: g[0])
+
+
+# --- batch ------------------------------------------------------------------------
+
+
+def _check_prior(prior: TagMap | None, config: MappingConfig) -> None:
+    if prior is not None and prior.family != config.family:
+        raise MappingError(
+            f"the prior map's family {prior.family!r} differs from the tags' family "
+            f"{config.family!r}"
+        )
+
+
+def _choose_seeds(
+    stats: _Stats, keyframes: list[_Keyframe], config: MappingConfig, prior: TagMap | None
+) -> tuple[dict[int, np.ndarray], int | None]:
+    if stats.frames_with_tags == 0:
+        raise MappingError("no tags were detected in any frame")
+    if stats.frames_with_tags < 2:
+        raise MappingError("only one frame has tags; mapping needs several views")
+    if config.anchor is not None and config.anchor not in stats.seen:
+        raise MappingError(f"anchor tag {config.anchor} is never seen")
+    if not keyframes:
+        if stats.single_ambiguous and sum(stats.single_ambiguous.values()) == sum(
+            stats.single_views.values()
+        ):
+            raise MappingError("only ambiguous single-tag views: no frame sees two tags at once")
+        if config.min_tags > 2:
+            raise MappingError(
+                f"no frame sees {config.min_tags} tags at once, as {config.factors} factors need"
+            )
+        raise MappingError("no frame sees two tags at once, so no tag can be placed")
+    multi = set(stats.seen_multi)
+    if prior is not None and config.anchor is None:
+        seeds = {i: prior[i].map_T_tag for i in prior.ids if i in multi}
+        if not seeds:
+            raise MappingError("no tag of the prior map is seen together with another tag")
+        return seeds, None
+    anchor = min(multi) if config.anchor is None else config.anchor
+    if anchor not in multi:
+        raise MappingError(f"anchor tag {anchor} is never seen together with another tag")
+    if prior is not None:
+        seeds = {i: prior[i].map_T_tag for i in prior.ids if i in multi}
+        if anchor not in seeds:
+            raise MappingError(f"anchor tag {anchor} is not in the prior map")
+        return seeds, anchor
+    return {anchor: np.eye(4)}, anchor
+
+
+def ingest(
+    frames: Iterable[tuple[float, list[TagDetection]]],
+    config: MappingConfig,
+    progress: Callable[[float], None] | None = None,
+    share: float = 1.0,
+) -> tuple[list[_Keyframe], _Stats]:
+    """Keyframes of a frame stream, and what the stream contained."""
+    stats = _Stats()
+    selector = _KeyframeSelector(config)
+    keyframes: list[_Keyframe] = []
+    total = len(frames) if hasattr(frames, "__len__") else None  # type: ignore[arg-type]
+    for n, (stamp, tags) in enumerate(frames):
+        stats.add(tags, config.max_ambiguity, config.min_tags)
+        by_id = _by_id(tags)
+        if selector.accept(by_id):
+            keyframes.append(_Keyframe(len(keyframes), float(stamp), by_id))
+        if progress is not None and total:
+            progress(share * (n + 1) / total)
+    return keyframes, stats
+
+
+def _by_id(tags: list[TagDetection]) -> dict[int, TagDetection]:
+    """One detection per id (a duplicated id in a frame is a misread: keep the
+    better-reprojecting one)."""
+    out: dict[int, TagDetection] = {}
+    for d in tags:
+        if d.id not in out or d.reprojection_error < out[d.id].reprojection_error:
+            out[d.id] = d
+    return out
+
+
+def build_map(
+    frames: Iterable[tuple[float, list[TagDetection]]],
+    camera: CameraModel,
+    config: MappingConfig = MappingConfig(),
+    prior: TagMap | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> MappingResult:
+    """The tag map of a stream of ``(stamp, detections)`` frames, batch-optimized.
+
+    ``prior``: a surveyed map whose tags hold the gauge with their covariances;
+    its unobserved tags are kept unchanged in the result. ``progress`` gets 0..1.
+    Raises MappingError with a one-line reason when nothing can be mapped.
+    """
+    t_start = time.perf_counter()
+    _check_prior(prior, config)
+    keyframes, stats = ingest(frames, config, progress, share=0.5)
+    t_ingest = time.perf_counter()
+    seeds, anchor = _choose_seeds(stats, keyframes, config, prior)
+    cameras, placed = _initialize(camera, keyframes, seeds, config)
+    t_init = time.perf_counter()
+    if progress is not None:
+        progress(0.6)
+
+    builder = _GraphBuilder(camera, config)
+    measurements = _measurements(keyframes, cameras, placed)
+    rejected: list[dict[str, Any]] = []
+    result, graph, iterations = _solve(builder, measurements, cameras, placed, seeds, prior, config)
+    # second pass: re-pick IPPE twins against the optimum and drop outliers
+    cam_opt, tag_opt = _poses(result, cameras, placed)
+    changed = _repick_twins(measurements, cam_opt, tag_opt)
+    if config.factors == "range":  # no camera orientation to reproject with: kernel only
+        kept, dropped = measurements, []
+    else:
+        kept, dropped = _split_outliers(camera, measurements, cam_opt, tag_opt, config.reject_px)
+    if dropped or changed:
+        for m, err in dropped:
+            rejected.append(
+                {
+                    "stamp": keyframes[m.keyframe].stamp,
+                    "tag": m.tag,
+                    "reprojection_px": _finite(err),
+                }
+            )
+        measurements = kept
+        result, graph, more = _solve(builder, measurements, cam_opt, tag_opt, seeds, prior, config)
+        iterations += more
+        cam_opt, tag_opt = _poses(result, cameras, placed)
+    t_opt = time.perf_counter()
+    if progress is not None:
+        progress(0.85)
+
+    covariances, covariance_note = _marginal_covariances(graph, result, tag_opt, config)
+    t_marg = time.perf_counter()
+    tag_map, report = _assemble(
+        camera, config, prior, stats, keyframes, measurements, cam_opt, tag_opt, covariances
+    )
+    report.update(
+        anchor=anchor,
+        final_error=_finite(graph.error(result)),
+        iterations=iterations,
+        rejected=rejected,
+        covariance_note=covariance_note,
+        timings={
+            "ingest_s": t_ingest - t_start,
+            "initialize_s": t_init - t_ingest,
+            "optimize_s": t_opt - t_init,
+            "marginals_s": t_marg - t_opt,
+            "total_s": time.perf_counter() - t_start,
+        },
+    )
+    if progress is not None:
+        progress(1.0)
+    return MappingResult(tag_map, report)
+
+
+def _finite(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _measurements(
+    keyframes: list[_Keyframe], cameras: dict[int, np.ndarray], placed: dict[int, np.ndarray]
+) -> list[_Measurement]:
+    out = []
+    for kf in keyframes:
+        if kf.index not in cameras:
+            continue
+        camera_T_map = invert(cameras[kf.index])
+        for i, d in kf.tags.items():
+            if i in placed:
+                out.append(_Measurement(kf.index, i, d, _pick_twin(d, camera_T_map @ placed[i])))
+    return out
+
+
+def _solve(
+    builder: _GraphBuilder,
+    measurements: list[_Measurement],
+    cameras: dict[int, np.ndarray],
+    placed: dict[int, np.ndarray],
+    seeds: dict[int, np.ndarray],
+    prior: TagMap | None,
+    config: MappingConfig,
+) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph, int]:
+    builder.size_slots = {}
+    graph = _gauge_factors(seeds, prior)
+    values = gtsam.Values()
+    used_cams = {m.keyframe for m in measurements}
+    used_tags = {m.tag for m in measurements} | set(seeds)
+    sizes = {m.tag: m.detection.size for m in measurements}
+    for k in sorted(used_cams):
+        values.insert(X(k), gtsam.Pose3(cameras[k]))
+    for j in sorted(used_tags):
+        size = sizes.get(j) or (prior[j].size if prior is not None else 1.0)
+        values.insert(builder.tag_values(j, size, placed[j]))
+        graph.push_back(builder.tag_factors(j, size, values))
+    builder.prepare(measurements)
+    for m in measurements:
+        for factor in builder.measurement_factors(m):
+            graph.add(factor)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(config.max_iterations)
+    params.setRelativeErrorTol(1e-7)
+    params.setAbsoluteErrorTol(1e-9)
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    try:
+        result = optimizer.optimize()
+    except RuntimeError as exc:
+        raise MappingError(f"the optimizer failed: {str(exc).splitlines()[0]}") from None
+    return result, graph, int(optimizer.iterations())
+
+
+def _poses(
+    result: gtsam.Values, cameras: dict[int, np.ndarray], placed: dict[int, np.ndarray]
+) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    cams = {k: result.atPose3(X(k)).matrix() for k in cameras if result.exists(X(k))}
+    tags = {j: result.atPose3(L(j)).matrix() for j in placed if result.exists(L(j))}
+    return cams, tags
+
+
+def _repick_twins(
+    measurements: list[_Measurement],
+    cams: dict[int, np.ndarray],
+    tags: dict[int, np.ndarray],
+    relinearize: bool = False,
+) -> int:
+    """Re-pick each measurement's IPPE twin against the optimum (and propagate its
+    noise there): the number of twins changed."""
+    changed = 0
+    for m in measurements:
+        predicted = invert(cams[m.keyframe]) @ tags[m.tag]
+        best = _pick_twin(m.detection, predicted)
+        if best is not m.camera_T_tag:
+            m.camera_T_tag = best
+            changed += 1
+        if relinearize:
+            m.linearize_at = predicted
+        m.information = None
+    return changed
+
+
+def _split_outliers(
+    camera: CameraModel,
+    measurements: list[_Measurement],
+    cams: dict[int, np.ndarray],
+    tags: dict[int, np.ndarray],
+    reject_px: float,
+) -> tuple[list[_Measurement], list[tuple[_Measurement, float]]]:
+    errors = _reprojection_rms(
+        camera,
+        [invert(cams[m.keyframe]) @ tags[m.tag] for m in measurements],
+        [m.detection for m in measurements],
+    )
+    kept: list[_Measurement] = []
+    dropped: list[tuple[_Measurement, float]] = []
+    for m, e in zip(measurements, errors, strict=True):
+        if e <= reject_px:
+            kept.append(m)
+        else:
+            dropped.append((m, float(e)))
+    # never drop a camera's last two measurements or a tag's last one: keep the graph whole
+    per_cam = Counter(m.keyframe for m in kept)
+    per_tag = Counter(m.tag for m in kept)
+    final_dropped = []
+    for m, e in dropped:
+        if per_cam[m.keyframe] < 2 or per_tag[m.tag] < 1:
+            kept.append(m)
+            per_cam[m.keyframe] += 1
+            per_tag[m.tag] += 1
+        else:
+            final_dropped.append((m, e))
+    return kept, final_dropped
+
+
+def _marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph,
+    result: gtsam.Values,
+    tags: dict[int, np.ndarray],
+    config: MappingConfig,
+) -> tuple[dict[int, np.ndarray], str | None]:
+    if not config.covariances:
+        return {}, "covariances not computed"
+    try:
+        marginals = gtsam.Marginals(graph, result)
+        out = {}
+        for j in tags:
+            cov = np.asarray(marginals.marginalCovariance(L(j)))
+            out[j] = 0.5 * (cov + cov.T)
+        return out, None
+    except RuntimeError as exc:
+        return {}, f"marginals failed: {str(exc).splitlines()[0]}"
+
+
+def _assemble(
+    camera: CameraModel,
+    config: MappingConfig,
+    prior: TagMap | None,
+    stats: _Stats,
+    keyframes: list[_Keyframe],
+    measurements: list[_Measurement],
+    cams: dict[int, np.ndarray],
+    tags: dict[int, np.ndarray],
+    covariances: dict[int, np.ndarray],
+) -> tuple[TagMap, dict[str, Any]]:
+    """The map and the report's common part."""
+    errors = _reprojection_rms(
+        camera,
+        [invert(cams[m.keyframe]) @ tags[m.tag] for m in measurements],
+        [m.detection for m in measurements],
+    )
+    per_tag: dict[int, list[float]] = {}
+    for m, e in zip(measurements, errors, strict=True):
+        per_tag.setdefault(m.tag, []).append(float(e))
+    out_tags: dict[int, Tag] = dict(prior.tags) if prior is not None else {}
+    observed = set(per_tag)
+    for j, map_T_tag in tags.items():
+        if j not in observed:
+            continue
+        size = stats.sizes.get(j, prior[j].size if prior is not None and j in prior else 0.0)
+        extra = dict(out_tags[j].extra) if j in out_tags else {}
+        extra["observations"] = int(stats.seen[j])
+        cov = covariances.get(j)
+        out_tags[j] = Tag(j, float(size), map_T_tag, cov, extra)
+    family = prior.family if prior is not None else config.family
+    frame_id = prior.frame_id if prior is not None else "map"
+    extra = dict(prior.extra) if prior is not None else {}
+    tag_map = TagMap(out_tags, family, frame_id, extra)
+
+    excluded = []
+    for j in sorted(stats.seen):
+        if j in observed:
+            continue
+        if j not in stats.seen_multi:
+            ambiguous = stats.single_ambiguous[j] == stats.single_views[j]
+            views = (
+                "single-tag views" if config.min_tags == 2 else f"views of < {config.min_tags} tags"
+            )
+            reason = f"seen only in ambiguous {views}" if ambiguous else f"seen only in {views}"
+        else:
+            reason = "not connected to the anchor's group of tags"
+        excluded.append({"id": j, "reason": reason, "observations": int(stats.seen[j])})
+    loose = [e["id"] for e in excluded if e["reason"].startswith("not connected")]
+    groups = _components((tuple(kf.tags) for kf in keyframes), loose)
+    all_errors = np.array([e for e in errors if math.isfinite(e)])
+    report: dict[str, Any] = {
+        "factors": config.factors,
+        "frames": stats.frames,
+        "frames_with_tags": stats.frames_with_tags,
+        "keyframes": len(keyframes),
+        "keyframes_used": len({m.keyframe for m in measurements}),
+        "measurements": len(measurements),
+        "tags_mapped": sorted(observed),
+        "excluded": excluded,
+        "disconnected_groups": groups,
+        "reprojection_rms_px": _finite(np.sqrt(np.mean(all_errors**2)))
+        if len(all_errors)
+        else None,
+        "tags": {
+            str(j): {
+                "observations": int(stats.seen[j]),
+                "measurements": len(per_tag[j]),
+                "residual_rms_px": _finite(np.sqrt(np.mean(np.square(per_tag[j])))),
+                "residual_max_px": _finite(max(per_tag[j])),
+                "position_sigma_m": _position_sigma(covariances.get(j)),
+            }
+            for j in sorted(per_tag)
+        },
+    }
+    return tag_map, report
+
+
+def _position_sigma(cov: np.ndarray | None) -> float | None:
+    if cov is None:
+        return None
+    return _finite(math.sqrt(max(float(np.trace(cov[3:, 3:])), 0.0)))
+
+
+# --- incremental ------------------------------------------------------------------
+
+
+class Mapper:
+    """Incremental mapping with iSAM2: feed frames, read the current map any time.
+
+    Keyframes follow the same rules as :func:`build_map`. A keyframe enters the
+    graph once one of its tags is placed; until then it waits (the first keyframe
+    that sees the anchor starts the map). A new tag seen in one ambiguous view
+    only waits for a second view before it is placed. Not thread-safe.
+    """
+
+    def __init__(
+        self,
+        camera: CameraModel,
+        config: MappingConfig = MappingConfig(),
+        prior: TagMap | None = None,
+    ) -> None:
+        _check_prior(prior, config)
+        self.camera = camera
+        self.config = config
+        self.prior = prior
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
+        params.relinearizeSkip = 1
+        self._isam = gtsam.ISAM2(params)
+        self._builder = _GraphBuilder(camera, config)
+        self._selector = _KeyframeSelector(config)
+        self._stats = _Stats()
+        self._keyframes: list[_Keyframe] = []
+        self._waiting: list[_Keyframe] = []
+        self._cameras: dict[int, np.ndarray] = {}
+        self._tags: dict[int, np.ndarray] = {}
+        self._held: dict[int, list[tuple[int, TagDetection]]] = {}
+        self._measurements: list[_Measurement] = []
+        self._anchor: int | None = None
+        self._seeded = False
+        self._update_s: list[float] = []
+
+    def add_frame(self, stamp: float, tags: list[TagDetection]) -> None:
+        """Take one frame's detections (any frame: non-keyframes are only counted)."""
+        self._stats.add(tags, self.config.max_ambiguity, self.config.min_tags)
+        by_id = _by_id(tags)
+        if not self._selector.accept(by_id):
+            return
+        kf = _Keyframe(len(self._keyframes), float(stamp), by_id)
+        self._keyframes.append(kf)
+        self._waiting.append(kf)
+        self._drain()
+
+    def _drain(self) -> None:
+        while True:
+            for kf in self._waiting:
+                if self._integrate(kf):
+                    self._waiting.remove(kf)
+                    break
+            else:
+                return
+
+    def _seed(self, kf: _Keyframe) -> bool:
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        if self.prior is not None and self.config.anchor is None:
+            seeds = {i: self.prior[i].map_T_tag for i in kf.tags if i in self.prior}
+        else:
+            anchor = min(kf.tags) if self.config.anchor is None else self.config.anchor
+            if anchor not in kf.tags:
+                return False
+            self._anchor = anchor
+            if self.prior is not None:
+                if anchor not in self.prior:
+                    raise MappingError(f"anchor tag {anchor} is not in the prior map")
+                seeds = {i: self.prior[i].map_T_tag for i in kf.tags if i in self.prior}
+            else:
+                seeds = {anchor: np.eye(4)}
+        if not seeds:
+            return False
+        graph.push_back(_gauge_factors(seeds, self.prior))
+        for j, map_T_tag in seeds.items():
+            size = kf.tags[j].size
+            values.insert(self._builder.tag_values(j, size, map_T_tag))
+            graph.push_back(self._builder.tag_factors(j, size, values))
+            self._tags[j] = map_T_tag
+        self._update(graph, values)
+        self._seeded = True
+        return True
+
+    def _integrate(self, kf: _Keyframe) -> bool:
+        if not self._seeded and not self._seed(kf):
+            return False
+        map_T_camera = _localize_camera(self.camera, kf, self._tags)
+        if map_T_camera is None:
+            return False
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        values.insert(X(kf.index), gtsam.Pose3(map_T_camera))
+        self._cameras[kf.index] = map_T_camera
+        camera_T_map = invert(map_T_camera)
+        new: list[_Measurement] = []
+        for i, d in kf.tags.items():
+            if i in self._tags:
+                new.append(
+                    _Measurement(kf.index, i, d, _pick_twin(d, camera_T_map @ self._tags[i]))
+                )
+                continue
+            held = [*self._held.get(i, []), (kf.index, d)]
+            views = [(self._cameras[k], det) for k, det in held]
+            map_T_tag = _choose_tag_pose(views, self.config.max_ambiguity, need_support=True)
+            if map_T_tag is None:
+                self._held[i] = held
+                continue
+            self._held.pop(i, None)
+            self._tags[i] = map_T_tag
+            values.insert(self._builder.tag_values(i, d.size, map_T_tag))
+            graph.push_back(self._builder.tag_factors(i, d.size, values))
+            for k, det in held:
+                twin = _pick_twin(det, invert(self._cameras[k]) @ map_T_tag)
+                new.append(_Measurement(k, i, det, twin))
+        self._builder.prepare(new)
+        for m in new:
+            for factor in self._builder.measurement_factors(m):
+                graph.add(factor)
+        self._measurements.extend(new)
+        self._update(graph, values)
+        return True
+
+    def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        t0 = time.perf_counter()
+        try:
+            self._isam.update(graph, values)
+        except RuntimeError as exc:
+            raise MappingError(f"iSAM2 update failed: {str(exc).splitlines()[0]}") from None
+        self._update_s.append(time.perf_counter() - t0)
+
+    @property
+    def update_times(self) -> list[float]:
+        """Seconds per iSAM2 update, in order."""
+        return list(self._update_s)
+
+    def _estimate(self) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        estimate = self._isam.calculateEstimate()
+        return _poses(estimate, self._cameras, self._tags)
+
+    def current_map(self) -> TagMap:
+        """The map as it stands, with marginal covariances (empty before the first
+        keyframe that sees the anchor)."""
+        cams, tags = self._estimate()
+        covariances = {}
+        if self.config.covariances:
+            for j in tags:
+                try:
+                    cov = np.asarray(self._isam.marginalCovariance(L(j)))
+                except RuntimeError:
+                    continue
+                covariances[j] = 0.5 * (cov + cov.T)
+        tag_map, _ = _assemble(
+            self.camera,
+            self.config,
+            self.prior,
+            self._stats,
+            self._keyframes,
+            self._measurements,
+            cams,
+            tags,
+            covariances,
+        )
+        return tag_map
+
+    def report(self) -> dict[str, Any]:
+        """The same report as :func:`build_map`'s, plus iSAM2 update timings."""
+        cams, tags = self._estimate()
+        _, report = _assemble(
+            self.camera,
+            self.config,
+            self.prior,
+            self._stats,
+            self._keyframes,
+            self._measurements,
+            cams,
+            tags,
+            {},
+        )
+        times = np.array(self._update_s) if self._update_s else np.zeros(1)
+        report.update(
+            anchor=self._anchor,
+            waiting_keyframes=len(self._waiting),
+            held_tags=sorted(self._held),
+            rejected=[],
+            timings={
+                "updates": len(self._update_s),
+                "update_p50_s": float(np.percentile(times, 50)),
+                "update_p95_s": float(np.percentile(times, 95)),
+                "update_total_s": float(np.sum(times)),
+            },
+        )
+        return report
+
+
+# --- datasets -----------------------------------------------------------------------
+
+
+class DatasetFrames:
+    """``(stamp, detections)`` per frame of a :class:`tagdock.dataset.Dataset`: the
+    recorded detections of a recording without images, else detections of each
+    image. Sized, so :func:`build_map` can report progress."""
+
+    def __init__(self, dataset: Any, detector_config: Any = None) -> None:
+        self.dataset = dataset
+        self.detector_config = detector_config
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[tuple[float, list[TagDetection]]]:
+        from tagdock.errors import MessageError
+
+        if not self.dataset.frames and self.dataset.detections is not None:
+            from pydantic import ValidationError
+
+            from tagdock.messages import DetectionsMsg
+
+            for n, payload in enumerate(self.dataset.detections):
+                try:
+                    msg = DetectionsMsg.model_validate(payload)
+                except ValidationError as exc:
+                    raise MessageError(
+                        f"{self.dataset.path}: detections[{n}] is not a detections payload "
+                        f"({exc.errors()[0]['msg']})"
+                    ) from None
+                yield msg.stamp, msg.to_detections()
+            return
+        from tagdock.detect import Detector
+
+        detector = Detector(self.dataset.camera, self.dataset.spec, self.detector_config)
+        for frame in self.dataset.iter_frames():
+            yield frame.stamp, detector.detect(frame.image).tags
+
+
+def dataset_frames(dataset: Any, detector_config: Any = None) -> DatasetFrames:
+    """The frames iterable of a dataset for :func:`build_map` or :class:`Mapper`."""
+    return DatasetFrames(dataset, detector_config)

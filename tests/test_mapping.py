@@ -1,0 +1,427 @@
+"""GTSAM mapping: known optima on synthetic detections, bad input, the incremental
+Mapper against the batch map, and image-based runs on small simulator datasets.
+
+Synthetic detections are made from geometry: a true tag map and camera poses,
+corners projected with the camera model plus Gaussian pixel noise, and IPPE per
+tag (the same ``tag_pose_ippe`` the detector uses), so the graph sees exactly the
+measurements a perfect detector with that corner noise would give.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tagdock.camera import CameraModel
+from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.errors import MappingError
+from tagdock.evaluate import map_error
+from tagdock.geometry import invert, make_transform
+from tagdock.mapping import (
+    Mapper,
+    MappingConfig,
+    build_map,
+    corner_jacobian,
+    relative_pose_information,
+)
+from tagdock.tagmap import Tag, TagMap, save_map, tag_object_points
+
+CAMERA = CameraModel(800, 600, 600.0, 600.0, 399.5, 299.5)
+DISTORTED = CameraModel(800, 600, 600.0, 600.0, 399.5, 299.5, (-0.12, 0.05, 0.001, -0.001, 0.0))
+
+
+# --- synthetic scenes ----------------------------------------------------------
+
+
+def _wall_tag(tag_id: int, x: float, z: float, size: float = 0.15, y: float = 2.0) -> Tag:
+    """A tag on the wall y = const, facing -y (toward the cameras), upright."""
+    R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # columns x_t, y_t, z_t
+    return Tag(tag_id, size, make_transform(R, [x, y, z]))
+
+
+def _side_tag(tag_id: int, y: float, z: float, size: float = 0.15) -> Tag:
+    """A tag on the wall x = -1, facing +x."""
+    R = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    return Tag(tag_id, size, make_transform(R, [-1.0, y, z]))
+
+
+def corner_scene(sizes: dict[int, float] | None = None) -> TagMap:
+    """Nine tags on a wall and four on a side wall, a tank corner."""
+    sizes = sizes or {}
+    tags = {}
+    for n, (x, z) in enumerate([(x, z) for z in (0.4, 0.9, 1.4) for x in (-0.5, 0.2, 0.9)]):
+        tags[n] = _wall_tag(n, x, z, sizes.get(n, 0.15))
+    for n, (y, z) in enumerate([(0.9, 0.5), (1.5, 0.5), (0.9, 1.2), (1.5, 1.2)], start=9):
+        tags[n] = _side_tag(n, y, z, sizes.get(n, 0.15))
+    return TagMap(tags)
+
+
+def look_at(position: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """map_T_camera of an OpenCV camera at ``position`` looking at ``target``, z up."""
+    z = target - position
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_transform(np.column_stack([x, y, z]), position)
+
+
+def sweep(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Camera poses sweeping in front of both walls, about 1.2-2 m from the tags."""
+    rng = np.random.default_rng(seed)
+    poses = []
+    for k in range(n):
+        s = k / max(n - 1, 1)
+        position = np.array(
+            [0.6 - 0.9 * s, 0.4 - 0.3 * math.sin(3 * s), 0.9 + 0.3 * math.sin(7 * s)]
+        )
+        target = np.array([0.2 - 1.4 * s, 2.0 - 0.6 * s, 0.9]) + rng.normal(0, 0.05, 3)
+        poses.append(look_at(position + rng.normal(0, 0.01, 3), target))
+    return poses
+
+
+def detect_synthetic(
+    camera: CameraModel,
+    tag_map: TagMap,
+    map_T_camera: np.ndarray,
+    rng: np.random.Generator,
+    noise_px: float = 0.3,
+    max_off_axis_deg: float = 75.0,
+) -> list[TagDetection]:
+    """What a detector with Gaussian corner noise would report in this view."""
+    camera_T_map = invert(map_T_camera)
+    out = []
+    for tag in tag_map.tags.values():
+        camera_T_tag = camera_T_map @ tag.map_T_tag
+        pts = tag.corners_map() @ camera_T_map[:3, :3].T + camera_T_map[:3, 3]
+        if np.any(pts[:, 2] < 0.2):
+            continue
+        t = camera_T_tag[:3, 3]
+        cos = -camera_T_tag[:3, 2] @ t / np.linalg.norm(t)
+        if math.degrees(math.acos(np.clip(cos, -1, 1))) > max_off_axis_deg:
+            continue
+        px = camera.project(pts)
+        if (
+            np.any(px < 2)
+            or np.any(px[:, 0] > camera.width - 3)
+            or np.any(px[:, 1] > camera.height - 3)
+        ):
+            continue
+        corners = px + rng.normal(0.0, noise_px, px.shape)
+        best, alt, err, err_alt = tag_pose_ippe(corners, tag.size, camera)
+        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        out.append(TagDetection(tag.id, corners, tag.size, best, alt, err, err_alt, side))
+    return out
+
+
+def synthetic_frames(
+    tag_map: TagMap,
+    poses: list[np.ndarray],
+    camera: CameraModel = CAMERA,
+    seed: int = 1,
+    noise_px: float = 0.3,
+) -> list[tuple[float, list[TagDetection]]]:
+    rng = np.random.default_rng(seed)
+    return [
+        (0.1 * k, detect_synthetic(camera, tag_map, T, rng, noise_px)) for k, T in enumerate(poses)
+    ]
+
+
+# --- measurement model -----------------------------------------------------------
+
+
+def test_corner_jacobian_matches_finite_differences():
+    camera_T_tag = look_at(np.array([0.3, -1.5, 0.2]), np.zeros(3))
+    camera_T_tag = invert(camera_T_tag) @ _wall_tag(0, 0, 0, y=0.0).map_T_tag
+    size = 0.15
+    for camera in (CAMERA, DISTORTED):
+        J = corner_jacobian(camera, camera_T_tag, size)
+        numeric = np.zeros((8, 6))
+        h = 1e-6
+        from tagdock.geometry import se3_exp
+
+        def pixels(xi, camera=camera):
+            T = camera_T_tag @ se3_exp(xi)
+            pts = tag_object_points(size) @ T[:3, :3].T + T[:3, 3]
+            return camera.project(pts).reshape(-1)
+
+        for i in range(6):
+            e = np.zeros(6)
+            e[i] = h
+            numeric[:, i] = (pixels(e) - pixels(-e)) / (2 * h)
+        np.testing.assert_allclose(J, numeric, rtol=1e-4, atol=1e-3)
+
+
+def test_information_weakens_with_range_and_obliquity():
+    tag = _wall_tag(0, 0.0, 0.0, y=0.0)
+
+    def sigmas(position):
+        camera_T_tag = invert(look_at(np.array(position), np.zeros(3))) @ tag.map_T_tag
+        info = relative_pose_information(CAMERA, camera_T_tag, 0.15, 0.5)
+        return np.sqrt(np.diag(np.linalg.inv(info)))
+
+    near, far = sigmas([0.0, -1.0, 0.0]), sigmas([0.0, -3.0, 0.0])
+    oblique = sigmas([0.866, -0.5, 0.0])  # 1 m away, 60 degrees off the tag's normal
+    # depth (tag z) grows ~ range^2, everything else at least ~ range
+    assert far[5] > 6 * near[5]
+    assert np.all(far > 2.5 * near)
+    # obliquity: position along the foreshortened axis (tag x) is far less certain ...
+    assert oblique[3] > 5 * near[3]
+    # ... while a frontal view is the worst for tilt (the IPPE ambiguity)
+    assert near[0] > 5 * oblique[0]
+
+
+# --- batch ---------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def corner_frames():
+    return synthetic_frames(corner_scene(), sweep(200))
+
+
+@pytest.mark.parametrize("factors", ["pose", "corners"])
+def test_batch_recovers_known_map(corner_frames, factors):
+    truth = corner_scene()
+    result = build_map(corner_frames, CAMERA, MappingConfig(factors=factors))
+    acc = map_error(result.tag_map, truth)
+    assert acc.missing == []
+    assert acc.position_mean < 0.002, acc.position_errors
+    assert acc.position_max < 0.006
+    assert acc.rotation_mean_deg < (0.3 if factors == "pose" else 0.2)
+    report = result.report
+    json.dumps(report)
+    assert report["anchor"] == 0
+    assert report["excluded"] == [] and report["disconnected_groups"] == []
+    assert report["keyframes"] < len(corner_frames)
+    assert 0.2 < report["reprojection_rms_px"] < 0.5  # noise was 0.3 px per coordinate
+    anchor = result.tag_map[0]
+    np.testing.assert_allclose(anchor.map_T_tag, np.eye(4), atol=1e-5)
+
+
+def test_covariances_are_honest(corner_frames):
+    """Marginal sigmas of tag positions are the size of the actual errors."""
+    truth = corner_scene()
+    result = build_map(corner_frames, CAMERA, MappingConfig(corner_sigma_px=0.3))
+    acc = map_error(result.tag_map, truth)
+    ratios = []
+    for tag_id, err in zip(acc.ids, acc.position_errors, strict=True):
+        tag = result.tag_map[tag_id]
+        assert tag.covariance.shape == (6, 6)
+        assert np.all(np.linalg.eigvalsh(tag.covariance) > -1e-15)
+        assert tag.extra["observations"] > 0
+        if tag_id != 0:
+            ratios.append(err / math.sqrt(np.trace(tag.covariance[3:, 3:])))
+    # errors are measured after a best-fit alignment, so slightly below the marginal sigma
+    assert 0.15 < float(np.median(ratios)) < 2.0, ratios
+    # tags far from the anchor are less certain than the anchor's neighbours
+    sig = {j: np.trace(result.tag_map[j].covariance[3:, 3:]) for j in result.tag_map.ids}
+    assert sig[12] > sig[1]
+
+
+def test_two_tag_sizes():
+    sizes = {1: 0.08, 4: 0.08, 7: 0.08, 10: 0.3}
+    truth = corner_scene(sizes)
+    frames = synthetic_frames(truth, sweep(150, seed=3), seed=4)
+    result = build_map(frames, CAMERA)
+    acc = map_error(result.tag_map, truth)
+    assert acc.missing == []
+    assert acc.position_mean < 0.003
+    assert result.tag_map[10].size == 0.3 and result.tag_map[1].size == 0.08
+
+
+def test_distorted_camera():
+    truth = corner_scene()
+    frames = synthetic_frames(truth, sweep(120, seed=5), camera=DISTORTED, seed=6)
+    for factors in ("pose", "corners"):
+        result = build_map(frames, DISTORTED, MappingConfig(factors=factors))
+        acc = map_error(result.tag_map, truth)
+        assert acc.position_mean < 0.003, (factors, acc.position_errors)
+
+
+def test_range_factors_map_positions(corner_frames):
+    truth = corner_scene()
+    """The seed study's range-only factors: they map, but a wall of nearly coplanar
+    tags leaves range-only geometry weak; the corner factors do far better."""
+    result = build_map(corner_frames, CAMERA, MappingConfig(factors="range"))
+    acc = map_error(result.tag_map, truth)
+    assert acc.missing == []
+    assert acc.position_mean < 0.5
+    assert result.report["factors"] == "range"
+    corners = build_map(corner_frames, CAMERA, MappingConfig(factors="corners")).tag_map
+    assert map_error(corners, truth).position_mean < acc.position_mean / 10
+
+
+def test_outliers_are_rejected(corner_frames):
+    """A misread tag id in a few frames (tag 4's corners reported as tag 7's)."""
+    truth = corner_scene()
+    frames = []
+    corrupted = 0
+    for k, (stamp, tags) in enumerate(corner_frames):
+        ids = {d.id for d in tags}
+        if k % 10 == 0 and len(tags) >= 3:
+            wrong = max(set(truth.ids) - ids)  # a tag seen elsewhere, not here
+            d = tags[-1]
+            misread = TagDetection(
+                wrong,
+                d.corners,
+                d.size,
+                d.camera_T_tag,
+                d.camera_T_tag_alt,
+                d.reprojection_error,
+                d.reprojection_error_alt,
+                d.side_px,
+            )
+            tags = [*tags[:-1], misread]
+            corrupted += 1
+        frames.append((stamp, tags))
+    assert corrupted >= 3
+    result = build_map(frames, CAMERA, MappingConfig(keyframe_translation=0.0))
+    acc = map_error(result.tag_map, truth)
+    assert acc.position_max < 0.01, acc.position_errors
+    assert len(result.report["rejected"]) >= corrupted
+
+
+def test_anchor_and_prior(corner_frames, tmp_path):
+    truth = corner_scene()
+    anchored = build_map(corner_frames, CAMERA, MappingConfig(anchor=5))
+    np.testing.assert_allclose(anchored.tag_map[5].map_T_tag, np.eye(4), atol=1e-5)
+    assert map_error(anchored.tag_map, truth).position_mean < 0.002
+    # a prior map of three surveyed tags puts the result in the prior's frame
+    survey = {j: truth[j] for j in (0, 2, 6)}
+    survey[99] = _wall_tag(99, 3.0, 3.0)  # never seen: kept as it is
+    prior = TagMap(survey, extra={"metadata": {"source": "survey"}})
+    result = build_map(corner_frames, CAMERA, prior=prior)
+    out = result.tag_map
+    assert 99 in out and out[99].extra.get("observations") is None
+    assert out.extra == {"metadata": {"source": "survey"}}
+    for j in truth.ids:  # no alignment needed: the prior holds the gauge
+        assert np.linalg.norm(out[j].position - truth[j].position) < 0.006, j
+    assert result.report["anchor"] is None
+
+
+def test_disconnected_and_single_tag_views():
+    truth = corner_scene()
+    tags = dict(truth.tags)
+    tags[20] = _wall_tag(20, 4.0, 1.0)  # far right: seen with 21 only
+    tags[21] = _wall_tag(21, 4.3, 1.0)
+    tags[30] = _wall_tag(30, 8.0, 1.0)  # alone
+    world = TagMap(tags)
+    poses = sweep(120)
+    poses += [look_at(np.array([4.15, 0.8, 1.0]), np.array([4.15, 2.0, 1.0]))] * 3
+    poses += [
+        look_at(np.array([8.0 + 0.1 * k, 0.8, 1.0]), np.array([8.0, 2.0, 1.0])) for k in range(3)
+    ]
+    result = build_map(synthetic_frames(world, poses), CAMERA)
+    report = result.report
+    assert 20 not in result.tag_map and 30 not in result.tag_map
+    assert report["disconnected_groups"] == [[20, 21]]
+    reasons = {e["id"]: e["reason"] for e in report["excluded"]}
+    assert reasons[30].startswith("seen only in") and "single-tag" in reasons[30]
+    assert reasons[20] == reasons[21] == "not connected to the anchor's group of tags"
+    assert map_error(result.tag_map, truth).missing == []
+
+
+def test_ambiguous_views_are_resolved_by_other_views():
+    """Far, nearly frontal views make single-tag IPPE ambiguous; the map is still right."""
+    truth = corner_scene()
+    poses = [
+        look_at(np.array([0.2 + 0.1 * math.sin(k), -2.5, 0.9]), np.array([0.2, 2.0, 0.9]))
+        for k in range(60)
+    ]
+    poses += sweep(60)
+    frames = synthetic_frames(truth, poses, noise_px=0.5)
+    n_ambiguous = sum(d.ambiguity > 0.6 for _, tags in frames for d in tags)
+    assert n_ambiguous > 20
+    result = build_map(frames, CAMERA)
+    acc = map_error(result.tag_map, truth)
+    assert acc.rotation_errors_deg.max() < 2.0  # a wrong IPPE twin is off by 10+ degrees
+    assert acc.rotation_mean_deg < 0.6
+    assert acc.position_mean < 0.002
+
+
+@pytest.mark.parametrize(
+    ("frames", "config", "prior", "message"),
+    [
+        ([(0.0, []), (0.1, [])], MappingConfig(), None, "no tags"),
+        ("single", MappingConfig(), None, "only one frame"),
+        ("lonely", MappingConfig(), None, "no frame sees two tags"),
+        ("good", MappingConfig(anchor=42), None, "anchor tag 42 is never seen"),
+        ("good", MappingConfig(), TagMap({}, family="tag25h9"), "family"),
+    ],
+)
+def test_bad_input(corner_frames, frames, config, prior, message):
+    if frames == "single":
+        frames = corner_frames[:1]
+    elif frames == "lonely":  # every view is of a single tag, all ambiguous
+        truth = TagMap({0: corner_scene()[0]})
+        poses = [
+            look_at(np.array([-0.5, -2.0 + 0.01 * k, 0.4]), truth[0].position) for k in range(5)
+        ]
+        frames = synthetic_frames(truth, poses, noise_px=0.5)
+    elif frames == "good":
+        frames = corner_frames
+    with pytest.raises(MappingError, match=message):
+        build_map(frames, CAMERA, config, prior)
+
+
+def test_progress_is_monotone(corner_frames):
+    seen = []
+    build_map(corner_frames, CAMERA, progress=seen.append)
+    assert seen[-1] == 1.0
+    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(seen, seen[1:], strict=False))
+
+
+# --- incremental -----------------------------------------------------------------------
+
+
+def test_mapper_agrees_with_batch(corner_frames):
+    truth = corner_scene()
+    mapper = Mapper(CAMERA, MappingConfig())
+    maps = []
+    for k, (stamp, tags) in enumerate(corner_frames):
+        mapper.add_frame(stamp, tags)
+        if k == 15:
+            maps.append(mapper.current_map())
+    incremental = mapper.current_map()
+    batch = build_map(corner_frames, CAMERA).tag_map
+    assert incremental.ids == batch.ids == truth.ids
+    for j in truth.ids:
+        assert np.linalg.norm(incremental[j].position - batch[j].position) < 0.001, j
+        assert incremental[j].covariance is not None
+    assert map_error(incremental, truth).position_mean < 0.002
+    # half way, fewer tags; by the end every tag, and the early ones moved with the rest
+    assert len(maps[0]) < len(incremental)
+    report = mapper.report()
+    json.dumps(report)
+    assert report["timings"]["updates"] > 0
+
+
+def test_mapper_moves_old_tags_after_reoptimization():
+    """Tags are variables of the same graph as the cameras: a later view that pins
+    the far tags also corrects the earlier estimate of tags placed with drift."""
+    truth = corner_scene()
+    frames = synthetic_frames(truth, sweep(200), noise_px=0.6, seed=9)
+    mapper = Mapper(CAMERA, MappingConfig())
+    for stamp, tags in frames[:100]:
+        mapper.add_frame(stamp, tags)
+    early = mapper.current_map()
+    for stamp, tags in frames[100:]:
+        mapper.add_frame(stamp, tags)
+    late = mapper.current_map()
+    moved = [np.linalg.norm(late[j].position - early[j].position) for j in early.ids if j != 0]
+    assert max(moved) > 1e-5
+    assert map_error(late, truth).position_mean <= map_error(early, truth).position_mean + 1e-3
+
+
+# --- command line -------------------------------------------------------------------------
+
+
+def _run_cli(*args):
+    return subprocess.run(
+        [sys.executable, "-m", "tagdock.cli", *args], capture_output=True, text=True, timeout=300
+    )
