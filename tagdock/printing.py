@@ -4,8 +4,9 @@ What users print must be what the map means: the tag's *size* is the edge of
 the outer black square (CONTRACT.md), so that square is exactly ``size``
 millimetres on paper at 100 % scale, and the module grid is the AprilTag
 reference image's (AprilRobotics/apriltag-imgs), not OpenCV's 180-degree
-rotated drawing. Each tag has a white quiet zone of two modules, a light grey
-dashed cut line round it, and its family, id and size written underneath.
+rotated drawing. Each tag has a white quiet zone of two modules, its family,
+id and size written in a strip underneath, and a light grey dashed cut line
+round both, so the label stays on the cut-out tag.
 
 Layout: one long sheet as wide as an A4 page (210 mm; wider if a tag needs
 it), tags left to right in rows, and no row straddles a 297 mm page break, so
@@ -81,7 +82,6 @@ def tags_svg(ids: list[int], size: float, family: str = "tag36h11", border_bits:
     cell_h = cell_w + LABEL_MM
     sheet_w = max(A4_WIDTH_MM, cell_w + 2 * PAGE_MARGIN_MM)
     columns = max(1, int((sheet_w - 2 * PAGE_MARGIN_MM + GAP_MM) // (cell_w + GAP_MM)))
-    font = max(2.5, min(4.0, 0.06 * cell_w))
 
     body: list[str] = []
     y = PAGE_MARGIN_MM
@@ -91,9 +91,7 @@ def tags_svg(ids: list[int], size: float, family: str = "tag36h11", border_bits:
             y = page_end + 2 * PAGE_MARGIN_MM  # start the row on the next page
         for k, index in enumerate(range(row_start, min(row_start + columns, len(ids)))):
             x = PAGE_MARGIN_MM + k * (cell_w + GAP_MM)
-            body.append(
-                _tag_group(ids[index], grids[index], family, size_mm, module, quiet, x, y, font)
-            )
+            body.append(_tag_group(ids[index], grids[index], family, size_mm, module, quiet, x, y))
         y += cell_h + GAP_MM
     sheet_h = y - GAP_MM + PAGE_MARGIN_MM
     head = (
@@ -118,7 +116,6 @@ def _tag_group(
     quiet: float,
     x: float,
     y: float,
-    font: float,
 ) -> str:
     """One tag: its black modules, the cut line and the label. The group origin
     is the top-left corner of the black square."""
@@ -129,7 +126,7 @@ def _tag_group(
     side = size_mm + 2 * quiet
     parts.append(
         f'<rect class="cut" x="{_mm(-quiet)}" y="{_mm(-quiet)}" width="{_mm(side)}" '
-        f'height="{_mm(side)}" fill="none" stroke="#b0b0b0" stroke-width="0.2" '
+        f'height="{_mm(side + LABEL_MM)}" fill="none" stroke="#b0b0b0" stroke-width="0.2" '
         f'stroke-dasharray="1 1"/>\n'
     )
     parts.append('<g class="modules" fill="#000000" shape-rendering="crispEdges">\n')
@@ -139,9 +136,10 @@ def _tag_group(
             f'height="{_mm(module)}"/>\n'
         )
     parts.append("</g>\n")
-    label = f"{family} id {tag_id} · {_mm(size_mm)} mm black square"
+    label = f"{family} id {tag_id} · {_mm(size_mm)} mm"
+    font = min(4.0, max(1.5, 0.9 * side / (0.6 * len(label))))
     parts.append(
-        f'<text x="{_mm(size_mm / 2)}" y="{_mm(size_mm + quiet + font * 1.1)}" '
+        f'<text x="{_mm(size_mm / 2)}" y="{_mm(size_mm + quiet + LABEL_MM / 2 + 0.35 * font)}" '
         f'font-family="sans-serif" font-size="{_mm(font)}" text-anchor="middle" '
         f'fill="#404040">{escape(label)}</text>\n'
     )

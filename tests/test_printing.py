@@ -115,3 +115,34 @@ def test_border_bits_two_is_wider_grid():
 def test_bad_input_names_the_field(ids, size, family, field):
     with pytest.raises(DetectionError, match=field):
         tags_svg(ids, size, family=family)
+
+
+def test_printed_sheet_detects_with_the_right_ids_and_corner_order():
+    """Rasterize the SVG's modules (4 px per mm) and detect: every id is read
+    and corner 0 is the printed tag's top-left, as CONTRACT.md says."""
+    from tagdock.camera import CameraModel
+    from tagdock.detect import Detector, DetectorConfig, TagSpec
+
+    ids = [0, 7, 29, 300]
+    groups = _groups(tags_svg(ids, 0.04))
+    ppm, pad = 4.0, 40
+    side = round(40 * ppm)
+    image = np.full((side + 2 * pad, (side + 2 * pad) * len(ids)), 255, np.uint8)
+    for k, group in enumerate(groups):
+        x0 = k * (side + 2 * pad) + pad
+        for r in group.iter(f"{SVG}rect"):
+            if r.get("class") == "cut":
+                continue
+            u, v = x0 + float(r.get("x")) * ppm, pad + float(r.get("y")) * ppm
+            w = float(r.get("width")) * ppm
+            image[round(v) : round(v + w), round(u) : round(u + w)] = 0
+    h, w = image.shape
+    camera = CameraModel(w, h, 1000.0, 1000.0, (w - 1) / 2, (h - 1) / 2)
+    # subpix: this checks the sheet, not the refinement (perfectly sharp, fronto-parallel)
+    found = Detector(camera, TagSpec(size=0.04), DetectorConfig(refine="subpix")).detect(image).tags
+    assert sorted(d.id for d in found) == ids
+    for d in found:
+        k = ids.index(d.id)
+        top_left = np.array([k * (side + 2 * pad) + pad - 0.5, pad - 0.5])
+        assert np.linalg.norm(d.corners[0] - top_left) < 1.0
+        assert d.corners[1][0] > d.corners[0][0] and d.corners[3][1] > d.corners[0][1]
