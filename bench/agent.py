@@ -112,7 +112,7 @@ def child(args: argparse.Namespace) -> None:
         "frames": len(timings),
         "fixes": agent.counters["fixes"],
         "fps": len(timings) / wall,
-        "rss_peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_peak_mb": _peak_rss_mb(),
         "preload_mb": preload_mb,
         "fps_cpu": len(timings) / cpu,
         "cpu_share": cpu / wall,
@@ -121,6 +121,16 @@ def child(args: argparse.Namespace) -> None:
         values = np.array([t[stage] for t in timings])
         out[stage] = [float(np.percentile(values, 50)), float(np.percentile(values, 95))]
     print(json.dumps(out))
+
+
+def _peak_rss_mb() -> float:
+    """VmHWM: the peak RSS of this process image (ru_maxrss would count the parent's
+    memory at fork time)."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    return float("nan")
 
 
 def write_dataset(path: Path, frames: int, seed: int) -> None:
