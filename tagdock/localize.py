@@ -3,24 +3,39 @@
 Two methods:
 
 - ``pnp`` (default): every corner of every visible map tag in one perspective-n-point
-  problem for ``map_T_camera``. It starts from the per-tag IPPE solutions (each tag's
-  two twins composed with its ``map_T_tag``), keeps the candidate that explains all
-  tags best, refines it with Levenberg-Marquardt on the corner reprojection error
-  (pixels, through the camera's distortion model), rejects tags that disagree with
-  the rest (a moved or misread tag) and reports a 6x6 covariance from the corner
-  noise. A single tag works: when its two IPPE twins fit about equally well, the
-  twin closest to the previous fix is taken, else the frame is an ``ambiguous``
-  dropout.
+  problem for ``map_T_camera``.
+
+  1. Candidates: each tag's two IPPE solutions (``TagDetection.camera_T_tag`` and
+     ``camera_T_tag_alt``, translation rescaled to the map's tag size) composed with
+     its ``map_T_tag``; each is scored on all tags with a per-tag Cauchy loss.
+  2. The best candidate is refined with Levenberg-Marquardt on all corners (pixels,
+     through the camera's distortion model): OpenCV's ``solvePnPRefineLM`` when every
+     tag agrees, else our own iteratively reweighted LM with the Cauchy loss, so a
+     moved or misread tag cannot drag the pose. If the result leaves no agreeing
+     majority, a few other candidates are tried.
+  3. Only (nearly) coplanar tags admit a mirrored second pose: then the other twin
+     and the best different-looking candidate are refined too. Two distinct minima
+     whose errors are close (see :class:`LocalizerConfig`) are ``ambiguous``: the one
+     closest to the previous fix (or the given prior) is taken, else the frame is an
+     ``ambiguous`` dropout. This is what makes a single tag usable without flips.
+  4. Tags whose RMS corner error exceeds ``outlier_px`` are rejected and named in
+     ``tags_rejected``; the rest (a strict majority, or the frame is an ``outlier``
+     dropout) get a final least-squares fit and a 6x6 covariance
+     ``sigma_px^2 (J^T J)^-1``, inflated when the residual is larger than the noise.
+
 - ``trilateration``: the original study's range-only method, kept for comparison:
-  ranges to four or more tag centres, least squares for the position only.
+  ranges to four or more tag centres, least squares for the position only (see
+  :meth:`Localizer._trilaterate` for the orientation it reports).
 
 Every call returns a :class:`LocalizationResult`: a fix, or a dropout with a
-:class:`Reason`. Pure numpy, OpenCV and scipy; no threads, logging or I/O.
+:class:`Reason`. Tags seen but absent from the map are ``too_few_tags`` (each named
+``not_in_map`` in ``tags_rejected``). Pure numpy, OpenCV and scipy; no threads,
+logging or I/O.
 
 Covariances are 6x6 in GTSAM's Pose3 tangent order (rx, ry, rz, tx, ty, tz) for a
-perturbation on the right, in the camera frame:
-``map_T_camera_true = map_T_camera @ Exp(xi)``. The position covariance in the map
-frame is ``R @ cov[3:, 3:] @ R.T`` with ``R = map_T_camera[:3, :3]``
+perturbation on the right, in the camera frame: ``map_T_camera @ Exp(xi)``, so the
+translation block is in camera axes. The position covariance in the map frame is
+``R @ cov[3:, 3:] @ R.T`` with ``R = map_T_camera[:3, :3]``
 (:attr:`LocalizationResult.position_covariance_map`).
 """
 
@@ -38,13 +53,7 @@ from scipy.spatial.transform import Rotation
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
 from tagdock.errors import LocalizationError
-from tagdock.geometry import (
-    invert,
-    make_transform,
-    rotation_error,
-    rvec_tvec_to_transform,
-    transform_to_rvec_tvec,
-)
+from tagdock.geometry import invert, make_transform, rotation_error
 from tagdock.tagmap import TagMap
 
 MIN_DEPTH = 1e-3  # metres: corners closer to (or behind) the camera plane make a pose invalid
@@ -52,7 +61,7 @@ PLANAR_DEG = 25.0  # tags whose normals are all this close may have a mirrored t
 MORE_SEEDS = 4  # extra seeds tried when the best one leaves no agreeing majority
 FINAL_TOLERANCE = 1e-10  # LM stops when the cost falls by less than this (relative)
 SEED_TOLERANCE = 1e-6  # the same for the seeds that only look for other minima
-LM_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 1e-12)
+LM_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 1e-9)  # OpenCV's LM
 
 
 class Status(StrEnum):
@@ -565,11 +574,14 @@ class Localizer:
         None for a fisheye lens or when some tag disagrees (then the robust fit runs)."""
         if self.camera.model != "pinhole":
             return None
-        rvec, tvec = transform_to_rvec_tvec(invert(map_T_camera))
+        camera_T_map = invert(map_T_camera)
+        rvec, _ = cv2.Rodrigues(camera_T_map[:3, :3])
+        tvec = camera_T_map[:3, 3:].copy()
         rvec, tvec = cv2.solvePnPRefineLM(
             points_map, pixels, self.camera.K, self.camera.dist, rvec, tvec, LM_CRITERIA
         )
-        refined = invert(rvec_tvec_to_transform(rvec, tvec))
+        R, _ = cv2.Rodrigues(rvec)
+        refined = invert(make_transform(R, tvec))
         tag_rms = self._tag_errors(refined, points_map, pixels)
         if not np.all(tag_rms <= self.config.outlier_px):
             return None

@@ -202,6 +202,27 @@ def test_covariance_is_consistent_nees_near_six():
     assert np.trace(small.covariance) > 4.0 * np.trace(fixed.covariance)
 
 
+@pytest.mark.parametrize("camera", [DISTORTED, FISHEYE], ids=["radtan", "fisheye"])
+def test_covariance_is_consistent_through_lens_distortion(camera):
+    """The Jacobian through OpenCV's distortion models: NEES still averages 6."""
+    rng = np.random.default_rng(31)
+    tag_map = corner_map()
+    localizer = Localizer(camera, LocalizerConfig(sigma_px=0.2, inflate_covariance=False))
+    nees = []
+    for trial in range(80):
+        map_T_camera = POSES[trial % len(POSES)]
+        result = localizer.localize(detections(camera, tag_map, map_T_camera, 0.2, rng), tag_map)
+        xi = tangent_error(map_T_camera, result.map_T_camera)
+        nees.append(float(xi @ np.linalg.solve(result.covariance, xi)))
+    assert 4.7 < np.mean(nees) < 7.3  # std of an 80-trial chi2(6) mean: 0.39
+
+
+def test_reasons_match_the_wire_messages():
+    from tagdock.messages import DROPOUT_REASONS
+
+    assert {r.value for r in Reason} == set(DROPOUT_REASONS)
+
+
 def test_position_covariance_in_the_map_frame():
     rng = np.random.default_rng(5)
     tag_map = corner_map()
@@ -529,6 +550,9 @@ def test_a_moved_tag_is_rejected_in_rendered_frames(tank_corner_hd):
     assert seen >= 3
 
 
+FLIP_DEG = 10.0  # flipped twins are 18 degrees or more off here; single-tag noise about 6 at most
+
+
 def far_path(n: int) -> list[np.ndarray]:
     """Camera poses 2 to 5 m from the tank corner's centre, slowly turning."""
     from tagdock.sim.trajectory import look_at as sim_look_at
@@ -567,17 +591,17 @@ def test_single_tags_at_2_to_5_m_never_flip():
         if tags:
             result = multi.localize(tags, tag_map)
             assert result.ok
-            assert math.degrees(rotation_error(result.map_T_camera, truth)) < 5.0
+            assert math.degrees(rotation_error(result.map_T_camera, truth)) < FLIP_DEG
         for tag in tags:
             cases += 1
             map_T_tag = tag_map[tag.id].map_T_tag
             best = rotation_error(map_T_tag @ invert(tag.camera_T_tag), truth)
             alt = rotation_error(map_T_tag @ invert(tag.camera_T_tag_alt), truth)
-            ippe_flips += best > alt and math.degrees(best) > 10.0
+            ippe_flips += best > alt and math.degrees(best) > FLIP_DEG
             alone = Localizer(camera).localize([tag], tag_map)
             if alone.ok:
                 no_prior_fixes += 1
-                assert math.degrees(rotation_error(alone.map_T_camera, truth)) < 10.0
+                assert math.degrees(rotation_error(alone.map_T_camera, truth)) < FLIP_DEG
             else:
                 assert alone.reason == Reason.AMBIGUOUS
             # A vehicle that had a fix and now sees only this tag.
@@ -585,7 +609,7 @@ def test_single_tags_at_2_to_5_m_never_flip():
             prior = first.map_T_camera if chain.last_map_T_camera is None else None
             result = chain.localize([tag], tag_map, prior_map_T_camera=prior)
             assert result.ok  # a fix on every frame with a usable tag
-            assert math.degrees(rotation_error(result.map_T_camera, truth)) < 10.0
+            assert math.degrees(rotation_error(result.map_T_camera, truth)) < FLIP_DEG
     assert cases >= 30
     assert ippe_flips >= 1, "the scenario should contain single-tag flips"
     assert no_prior_fixes >= 5
