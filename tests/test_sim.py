@@ -443,6 +443,11 @@ def test_write_dataset_jpeg_and_bad_input(tmp_path):
         write_dataset(tmp_path / "k", "nope", 1, 0, progress=False)
     with pytest.raises(SimError, match="width"):
         write_dataset(tmp_path / "k", "dock", 1, 0, width=4, progress=False)
+    with pytest.raises(SimError, match="seed"):
+        write_dataset(tmp_path / "k", "dock", 1, -1, progress=False)
+    with pytest.raises(SimError, match="fps"):
+        SimRig("dock", fps=0.0)
+    assert not (tmp_path / "k").exists()
 
 
 def test_sim_rig_streams_and_loops():

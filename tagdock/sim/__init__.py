@@ -13,6 +13,7 @@ with the generator ``default_rng([seed, i])``, whatever else is rendered.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections.abc import Iterator
@@ -34,7 +35,7 @@ from tagdock.sim.render import (
     visible_tags,
 )
 from tagdock.sim.scenes import DEFAULT_CAMERA, SCENES, Scene, camera_at, get_scene
-from tagdock.sim.trajectory import loop_progress
+from tagdock.sim.trajectory import check_seed, loop_progress
 
 __all__ = [
     "DEFAULT_CAMERA",
@@ -82,6 +83,7 @@ def write_dataset(
     from tagdock.dataset import DatasetWriter
 
     scene = _resolve_scene(scene)
+    check_seed(seed)
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
         raise SimError(f"frames must be a positive integer, got {frames!r}")
     camera = camera_at(scene.camera, width, height)
@@ -140,10 +142,10 @@ class SimRig:
         start_stamp: float = 0.0,
     ) -> None:
         self.scene = _resolve_scene(scene)
-        self.seed = seed
+        self.seed = check_seed(seed)
         self.camera = camera or self.scene.camera
-        self.fps = float(fps or self.scene.fps)
-        if not self.fps > 0:
+        self.fps = float(self.scene.fps if fps is None else fps)
+        if not (math.isfinite(self.fps) and self.fps > 0):
             raise SimError(f"fps must be positive, got {fps!r}")
         self.options = options or RenderOptions()
         self.start_stamp = start_stamp

@@ -21,7 +21,7 @@ Scenes (``SCENES``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -85,7 +85,6 @@ class Scene:
     fps: float = DEFAULT_FPS
     tag_margin_modules: float = 2.0  # white paper around the black square, in modules
     loop_frames: int = 400  # frames per round trip of the live rig
-    extra: dict = field(default_factory=dict)
 
     def trajectory(
         self, frames: int, seed: int = 0, fps: float | None = None

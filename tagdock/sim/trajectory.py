@@ -212,12 +212,19 @@ def sample_path(
         raise SimError(f"frames must be a positive integer, got {frames!r}")
     if not (math.isfinite(fps) and fps > 0):
         raise SimError(f"fps must be positive, got {fps!r}")
-    pose = path.sampler(seed)
+    pose = path.sampler(check_seed(seed))
     out = []
     for i in range(frames):
         s = i / (frames - 1) if frames > 1 else 0.5
         out.append((i / fps, pose(s)))
     return out
+
+
+def check_seed(seed: int) -> int:
+    """``seed`` if it is a non-negative integer; SimError otherwise."""
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise SimError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
 
 
 def loop_progress(k: int, period_frames: int) -> float:
