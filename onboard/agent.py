@@ -30,7 +30,7 @@ from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -45,6 +45,10 @@ from tagdock.errors import MapError, TagdockError
 from tagdock.localize import LocalizationResult, Localizer
 from tagdock.messages import LinkState, PoseMsg, StatusMsg
 from tagdock.tagmap import TagMap, load_map, loads_map, save_map
+
+if TYPE_CHECKING:
+    from onboard.mavlink import MavlinkBridge
+    from tagdock.recording import RecordingWriter
 
 log = logging.getLogger("tagdock.agent")
 
@@ -78,8 +82,8 @@ class Agent:
         settings: Settings,
         link: AgentLink,
         grabber: FrameGrabber,
-        mavlink: Any = None,
-        recorder: Any = None,
+        mavlink: MavlinkBridge | None = None,
+        recorder: RecordingWriter | None = None,
         tag_map: TagMap | None = None,
         camera_model: CameraModel | None = None,
         spec: TagSpec | None = None,
@@ -431,7 +435,8 @@ class Agent:
             self.link.publish("status", msg)
             if self.recorder is not None:
                 self.recorder.write_status(msg)
-        except TagdockError as exc:
+        except Exception as exc:  # status must not stop the loop (a closed session, a full disk)
+            self.counters["status_errors"] += 1
             log.warning("status not published: %s", exc)
 
 
