@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection, tag_pose_ippe
@@ -230,6 +232,35 @@ def test_position_covariance_in_the_map_frame():
     R = result.map_T_camera[:3, :3]
     assert np.allclose(result.position_covariance_map, R @ result.covariance[3:, 3:] @ R.T)
     assert np.all(np.linalg.eigvalsh(result.covariance) > 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    distance=st.floats(0.8, 3.5),
+    azimuth=st.floats(10.0, 80.0),
+    height=st.floats(0.2, 1.8),
+    look=st.tuples(st.floats(0.2, 1.4), st.floats(0.2, 1.4), st.floats(0.1, 1.0)),
+    subset=st.sets(st.integers(0, 11), min_size=1, max_size=5),
+)
+def test_noise_free_frames_give_the_true_pose_or_an_honest_dropout(
+    distance, azimuth, height, look, subset
+):
+    """Any view of any subset of the tags: the exact pose, or a dropout saying why
+    (ambiguous for a lone far tag); never a wrong fix."""
+    tag_map = corner_map()
+    a = math.radians(azimuth)
+    map_T_camera = look_at([distance * math.cos(a), distance * math.sin(a), height], look)
+    tags = detections(DISTORTED, tag_map, map_T_camera, 0.0, np.random.default_rng(0))
+    tags = [t for t in tags if t.id in subset]
+    result = Localizer(DISTORTED).localize(tags, tag_map)
+    if not tags:
+        assert result.reason == Reason.NO_TAGS
+    elif result.ok:
+        assert np.allclose(result.map_T_camera, map_T_camera, atol=1e-6)
+        assert result.tags_used == sorted(t.id for t in tags)
+    else:
+        assert result.reason == Reason.AMBIGUOUS
+        assert len({tuple(tag_map[t.id].map_T_tag[:3, 2]) for t in tags}) == 1  # coplanar
 
 
 # -- outliers ----------------------------------------------------------------------------
