@@ -171,33 +171,58 @@ class RayGrid:
     fov_hi: np.ndarray
 
 
+def _radtan_pixels(camera: CameraModel, x: np.ndarray, y: np.ndarray):
+    """OpenCV's rational radial-tangential model (4, 5 or 8 coefficients) in
+    numpy: pixels (u, v) of normalized coordinates (x, y)."""
+    k = list(camera.distortion) + [0.0] * (8 - len(camera.distortion))
+    k1, k2, p1, p2, k3, k4, k5, k6 = k
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return camera.fx * xd + camera.cx, camera.fy * yd + camera.cy
+
+
 def undistort_grid(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
     """Normalized coordinates (N, 2) of distorted pixels (N, 2), converged by
     Newton steps on the forward model until the reprojection error is below
-    1e-9 px (OpenCV's iteration alone stops short of that)."""
+    1e-9 px (OpenCV's iteration alone stops short of that), then checked on a
+    sample against OpenCV's own projection."""
     uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+    target = uv.reshape(-1, 2)
     if camera.model == "fisheye":
         xy = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist).reshape(-1, 2)
+        forward = camera.distort_normalized
     else:
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
         xy = cv2.undistortPoints(
             uv, camera.K, camera.dist, R=np.eye(3), P=np.eye(3), criteria=criteria
         ).reshape(-1, 2)
-    target = uv.reshape(-1, 2)
+
+        def forward(p: np.ndarray) -> np.ndarray:
+            return np.column_stack(_radtan_pixels(camera, p[:, 0], p[:, 1]))
+
     eps = 1e-7
-    for _ in range(4):
-        f = camera.distort_normalized(xy)
+    for _ in range(8):
+        f = forward(xy)
         err = f - target
         if np.abs(err).max() < 1e-9:
             break
-        fx = camera.distort_normalized(xy + np.array([eps, 0.0]))
-        fy = camera.distort_normalized(xy + np.array([0.0, eps]))
+        fx = forward(xy + np.array([eps, 0.0]))
+        fy = forward(xy + np.array([0.0, eps]))
         j11, j21 = (fx - f).T / eps
         j12, j22 = (fy - f).T / eps
         det = j11 * j22 - j12 * j21
         dx = (j22 * err[:, 0] - j12 * err[:, 1]) / det
         dy = (-j21 * err[:, 0] + j11 * err[:, 1]) / det
         xy = xy - np.column_stack([dx, dy])
+    step = max(1, len(xy) // 4000)  # OpenCV's projection is slow: check a sample
+    sample = slice(0, None, step)
+    # (contiguous: cv2.fisheye.distortPoints misreads strided arrays)
+    checked = camera.distort_normalized(np.ascontiguousarray(xy[sample]))
+    residual = np.abs(checked - target[sample]).max()
+    if not residual < 1e-6:
+        raise SimError(f"lens model does not invert over the image (residual {residual:.2g} px)")
     return xy
 
 
