@@ -90,12 +90,17 @@ class DetectorConfig:
     about 640 x 360 pixels of the same field of view, so the smallest tag found
     is the same angular size at any resolution (about 20 px at 1280 x 720).
     ``threshold_windows`` are the smallest and largest adaptive-threshold
-    windows (odd, pixels of the decimated image; cv2.aruco thresholds once
-    for each, so two windows cost about twice one: (5, 9) keeps recall at or
-    above cv2.aruco's three default windows on the simulated tanks and the
-    real photos). ``decode_rejected`` decodes the quads cv2.aruco could
-    not read in the small image again at full resolution (keeps small tags
-    when decimating).
+    windows (odd, pixels of the decimated image; cv2.aruco thresholds and
+    searches once per window, each one more costing about as much again);
+    None, the default, is (5, 5) at a decimation of 2 or more and (5, 9)
+    below. Below a decimation of 2 the quad search image is also smoothed
+    with a Gaussian of sigma ``presmooth * (2 - decimate)``: a 2x decimation
+    averages pixel noise away, and without it noise breaks the thin black
+    borders of small, hazy tags. With these defaults recall is at or above
+    cv2.aruco's three default windows on the simulated tanks and the real
+    photos.
+    ``decode_rejected`` decodes the quads cv2.aruco could not read in the
+    small image again at full resolution (keeps small tags when decimating).
     """
 
     max_range: float = 20.0
@@ -104,7 +109,8 @@ class DetectorConfig:
     max_reprojection_px: float = 2.0
     refine: str = "edge"
     decimate: float = 0.0
-    threshold_windows: tuple[int, int] = (5, 9)
+    threshold_windows: tuple[int, int] | None = None
+    presmooth: float = 0.8
     decode_rejected: bool = True
     edge_profiles: int = 16
     edge_iterations: int = 3
@@ -115,7 +121,7 @@ class DetectorConfig:
         if not (self.decimate == 0.0 or 1.0 <= self.decimate <= 8.0):
             raise DetectionError(f"decimate must be 0 (auto) or in [1, 8], got {self.decimate!r}")
         windows = self.threshold_windows
-        if not (
+        if windows is not None and not (
             isinstance(windows, tuple)
             and len(windows) == 2
             and all(isinstance(w, int) and w >= 3 and w % 2 == 1 for w in windows)
@@ -124,12 +130,20 @@ class DetectorConfig:
             raise DetectionError(
                 f"threshold_windows must be two odd integers >= 3, smallest first, got {windows!r}"
             )
+        if not (isinstance(self.presmooth, int | float) and 0 <= self.presmooth <= 5):
+            raise DetectionError(f"presmooth must be in [0, 5], got {self.presmooth!r}")
         if self.edge_profiles < 4 or self.edge_iterations < 1:
             raise DetectionError("edge_profiles must be >= 4 and edge_iterations >= 1")
         for name in ("max_range", "max_off_axis_deg", "min_side_px", "max_reprojection_px"):
             value = getattr(self, name)
             if not (isinstance(value, int | float) and value >= 0 and not math.isnan(value)):
                 raise DetectionError(f"{name} must be a non-negative number, got {value!r}")
+
+    def windows(self, decimate: float) -> tuple[int, int]:
+        """The adaptive-threshold windows used at a decimation."""
+        if self.threshold_windows is not None:
+            return self.threshold_windows
+        return (5, 5) if decimate >= 2.0 else (5, 9)
 
     def decimation(self, width: int, height: int) -> float:
         """The decimation used for a ``width`` x ``height`` image."""
@@ -249,11 +263,10 @@ class Detector:
             params = cv2.aruco.DetectorParameters()
             params.markerBorderBits = self.spec.border_bits
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-            params.adaptiveThreshWinSizeMin = c.threshold_windows[0]
-            params.adaptiveThreshWinSizeMax = c.threshold_windows[1]
-            params.adaptiveThreshWinSizeStep = max(
-                c.threshold_windows[1] - c.threshold_windows[0], 1
-            )
+            low, high = c.windows(decimate)
+            params.adaptiveThreshWinSizeMin = low
+            params.adaptiveThreshWinSizeMax = high
+            params.adaptiveThreshWinSizeStep = max(high - low, 1)
             # smallest quad searched: a little under min_side_px (at most 10 px) at
             # full resolution, so that larger min_side_px values are counted by the gate
             min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
@@ -359,6 +372,8 @@ class Detector:
             small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
         else:
             small = grey
+        if c.presmooth > 0 and decimate < 2.0:
+            small = cv2.GaussianBlur(small, (0, 0), c.presmooth * (2.0 - decimate))
         scale = np.array([width / small.shape[1], height / small.shape[0]])
         corners_cv, ids_cv, rejected_cv = self._aruco_for(small.shape, decimate).detectMarkers(
             small
