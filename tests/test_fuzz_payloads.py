@@ -269,3 +269,226 @@ def test_near_misses_of_valid_payloads(model, data):
             payload = _mutate(payload, path, data.draw(json_values))
         paths = list(_all_paths(payload))
     _check(model, json.dumps(payload))
+
+
+# Deeply nested JSON: json.loads raises RecursionError (not ValueError), which
+# neither decode() nor loads_map() turn into their one-line errors. Fix: catch
+# RecursionError beside ValueError in tagdock/messages.py decode() and in the
+# map parser (tagdock/tagmap.py loads_map).
+DEEP = [b"[" * 100_000, b'{"a":' * 100_000]
+DEEP_GAP = pytest.mark.xfail(strict=True, reason="RecursionError escapes on deep nesting")
+
+
+@DEEP_GAP
+@pytest.mark.parametrize("payload", DEEP, ids=["arrays", "objects"])
+@pytest.mark.parametrize("model", [m.PoseMsg, m.DetectionsMsg, m.StatusMsg], ids=str)
+def test_deeply_nested_json_is_a_message_error(model, payload):
+    with pytest.raises(MessageError):
+        m.decode(model, payload)
+
+
+@DEEP_GAP
+@pytest.mark.parametrize("payload", DEEP, ids=["arrays", "objects"])
+def test_a_deeply_nested_map_payload_is_a_map_error(payload):
+    from tagdock.errors import MapError
+    from tagdock.tagmap import loads_map
+
+    with pytest.raises(MapError):
+        loads_map(payload)
+
+
+# --- live: garbage on every key the agent and the topside subscribe to -----------------
+
+LIVE_GARBAGE = [
+    b"",
+    b"\xff\xfe\x00garbage",
+    b"null",
+    b"[]",
+    b"42",
+    b'"a string"',
+    b'{"stamp": NaN, "frame": 0, "status": "fix"}',
+    b'{"stamp": 1e999, "frame": 0, "tags": []}',
+    b'{"stamp": 1, "frame": -1, "status": "fix", "tags": []}',
+    b'{"format": "tagdock-map", "version": 1, "tags": [{"id": 0, "size": -1}]}',
+    b'{"format": "tagdock-map", "version": 1, "tags": [{"id": 0, "size": Infinity}]}',
+    json.dumps({**VALID[m.StatusMsg], "fps": "fast"}).encode(),
+    json.dumps({**VALID[m.PoseMsg], "covariance": [[1.0]]}).encode(),
+    b"{" * 1000 + b"}" * 1000,  # nested, but not deep enough for RecursionError
+    bytes(range(256)) * 4096,  # 1 MiB of binary
+]
+TOPSIDE_KINDS = ("detections", "pose", "status", "image")
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class _Stack:
+    """A topside process and an agent process (live sim source) on loopback Zenoh."""
+
+    def __init__(self, tmp, extra_agent_args=()):
+        import subprocess
+        import sys
+        from pathlib import Path
+
+        root = Path(__file__).resolve().parents[1]
+        self.z_topside = f"tcp/127.0.0.1:{_free_port()}"
+        self.z_agent = f"tcp/127.0.0.1:{_free_port()}"
+        self.url = f"http://127.0.0.1:{_free_port()}"
+        self.tmp = tmp
+        py = [sys.executable, "-m"]
+        self.procs = {}
+        self.logs = {}
+        cmds = {
+            "topside": [
+                *py, "topside.server", "--port", self.url.rsplit(":", 1)[1], "--no-viewer",
+                "--listen", self.z_topside, "--data", str(tmp / "topside"),
+            ],
+            "agent": [
+                *py, "onboard.agent", "--listen", self.z_agent, "--connect", self.z_topside,
+                "--source", "sim:tank_corner", "--sim-fps", "4", "--sim-width", "320",
+                "--sim-height", "240", "--status-rate", "4", "--state-dir", str(tmp / "agent"),
+                "--duration", "90", *extra_agent_args,
+            ],
+        }  # fmt: skip
+        for name, cmd in cmds.items():
+            self.logs[name] = tmp / f"{name}.log"
+            with self.logs[name].open("w") as log:
+                self.procs[name] = subprocess.Popen(
+                    cmd, cwd=root, stdout=log, stderr=subprocess.STDOUT
+                )
+            if name == "topside":
+                self.wait(lambda: self.get("/api/health") is not None, 30, "topside health")
+
+    def get(self, path):
+        import httpx
+
+        try:
+            r = httpx.get(self.url + path, timeout=2)
+        except httpx.HTTPError:
+            return None
+        return r.json() if r.status_code == 200 else None
+
+    def status(self) -> dict:
+        return self.get("/api/status") or {}
+
+    def agent_counters(self) -> dict:
+        rov = self.status().get("vehicles", {}).get("rov") or {}
+        return (rov.get("status") or {}).get("counters", {})
+
+    def alive(self, name) -> bool:
+        return self.procs[name].poll() is None
+
+    def wait(self, predicate, timeout, what):
+        import time
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for name, proc in self.procs.items():
+                assert proc.poll() is None, f"{name} exited: {self.logs[name].read_text()[-2000:]}"
+            if predicate():
+                return
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def close(self):
+        import signal
+        import subprocess
+
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs.values():
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture
+def stack(tmp_path):
+    s = _Stack(tmp_path)
+    try:
+        s.wait(lambda: s.agent_counters().get("frames", 0) >= 3, 60, "the agent's frames")
+        yield s
+    finally:
+        s.close()
+
+
+def _attacker(stack):
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("connect/endpoints", json.dumps([stack.z_topside, stack.z_agent]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    stack.wait(lambda: len(list(session.info.peers_zid())) >= 2, 10, "the attacker's links")
+    return session
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_garbage_on_every_subscribed_key_is_counted_and_survived(stack):
+    import time
+
+    before = stack.status()["link"]
+    agent_before = stack.agent_counters()
+    session = _attacker(stack)
+    try:
+        sent_topside = 0
+        for payload in LIVE_GARBAGE:
+            for vehicle in ("rov", "intruder"):  # the topside collects any vehicle
+                for kind in TOPSIDE_KINDS:
+                    session.put(f"tagdock/{vehicle}/{kind}", payload)
+                    sent_topside += 1
+            session.put("tagdock/rov/map", payload)
+            time.sleep(0.05)  # the agent drains its 8-map inbox between frames
+        garbage0 = before["garbage"]
+        stack.wait(
+            lambda: stack.status()["link"]["garbage"] - garbage0 >= sent_topside, 20, "garbage"
+        )
+        n = len(LIVE_GARBAGE)
+
+        def agent_counted():
+            c = stack.agent_counters()
+            rejected = c.get("maps_rejected", 0) - agent_before.get("maps_rejected", 0)
+            dropped = c.get("maps_dropped", 0) - agent_before.get("maps_dropped", 0)
+            return rejected + dropped >= n
+
+        stack.wait(agent_counted, 20, "the agent's rejected maps")
+        link = stack.status()["link"]
+        assert link["garbage"] - garbage0 == sent_topside
+        assert link["handler_errors"] == before["handler_errors"]
+        counters = stack.agent_counters()
+        assert counters.get("maps_accepted", 0) == agent_before.get("maps_accepted", 0)
+        assert counters.get("frame_errors", 0) == 0
+        # Both keep working: new frames, poses received, the link still up.
+        frames, poses = counters["frames"], link["received"]["pose"]
+        stack.wait(lambda: stack.agent_counters()["frames"] >= frames + 4, 20, "new frames")
+        stack.wait(lambda: stack.status()["link"]["received"]["pose"] >= poses + 4, 20, "poses")
+        assert stack.alive("agent") and stack.alive("topside")
+        rov = stack.status()["vehicles"]["rov"]
+        assert rov["alive"] and rov["status"]["map_error"]  # the last rejection is reported
+    finally:
+        session.close()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+@DEEP_GAP
+def test_a_deeply_nested_map_does_not_stop_the_agent(stack):
+    session = _attacker(stack)
+    try:
+        session.put("tagdock/rov/map", DEEP[0])
+        session.put("tagdock/rov/pose", DEEP[0])
+        frames = stack.agent_counters()["frames"]
+        stack.wait(lambda: stack.agent_counters()["frames"] >= frames + 8, 20, "new frames")
+        assert stack.status()["link"]["handler_errors"] == 0
+    finally:
+        session.close()
