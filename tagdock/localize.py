@@ -109,6 +109,8 @@ class LocalizerConfig:
     A prior also overrides a solution that is clear by the numbers above but whose
     gap is below ``prior_override_gap`` (in ``sigma_px**2``) when only the other twin
     agrees with the prior: corners biased by blur can make the wrong twin fit better.
+    The localizer's own previous fix serves as the prior for at most
+    ``prior_max_frames`` calls after it (a stale pose says little about the twins).
     """
 
     sigma_px: float = 0.15
@@ -118,6 +120,7 @@ class LocalizerConfig:
     twin_merge_deg: float = 2.0
     prior_max_deg: float = 30.0
     prior_override_gap: float = 100.0
+    prior_max_frames: int = 50
     inflate_covariance: bool = True
     max_iterations: int = 30
     trilateration_min_tags: int = 4
@@ -140,6 +143,8 @@ class LocalizerConfig:
             raise LocalizationError(
                 f"LocalizerConfig.ambiguity_ratio must be in (0, 1], got {self.ambiguity_ratio!r}"
             )
+        if self.prior_max_frames < 1:
+            raise LocalizationError("LocalizerConfig.prior_max_frames must be at least 1")
         if self.max_iterations < 1:
             raise LocalizationError("LocalizerConfig.max_iterations must be at least 1")
         if self.trilateration_min_tags < 4:
@@ -213,12 +218,18 @@ class Localizer:
         self.camera = camera
         self.config = config or LocalizerConfig()
         self._last_map_T_camera: np.ndarray | None = None
+        self._frames_since_fix = 0
         self._corner_cache: tuple[TagMap | None, dict[int, np.ndarray]] = (None, {})
 
     @property
     def last_map_T_camera(self) -> np.ndarray | None:
-        """The last ``pnp`` fix, used as the prior of the next frame."""
-        return None if self._last_map_T_camera is None else self._last_map_T_camera.copy()
+        """The last ``pnp`` fix, the prior of the next frames (None once it is older
+        than ``prior_max_frames`` calls)."""
+        if self._last_map_T_camera is None:
+            return None
+        if self._frames_since_fix > self.config.prior_max_frames:
+            return None
+        return self._last_map_T_camera.copy()
 
     def reset(self) -> None:
         """Forget the previous fix (call on a map swap)."""
@@ -235,8 +246,9 @@ class Localizer:
         """The camera pose of one frame from its detected tags.
 
         ``prior_map_T_camera`` (for example a pose propagated with the autopilot's
-        attitude) overrides the previous fix as the tie-breaker between ambiguous
-        twins; it never moves a pose the tags determine on their own.
+        attitude) replaces the previous fix as the tie-breaker between twin poses
+        that the tags allow about equally well (see :class:`LocalizerConfig`); it
+        never moves a pose and never enters the fit.
         Raises :class:`LocalizationError` only for bad arguments (unknown method,
         malformed prior); every frame yields a fix or a dropout.
         """
@@ -247,6 +259,8 @@ class Localizer:
                 f"unknown localization method {method!r} (pnp or trilateration)"
             ) from None
         prior = _check_prior(prior_map_T_camera)
+        if method == Method.PNP:
+            self._frames_since_fix += 1
         if tag_map is None:
             return _dropout(method, Reason.NO_MAP)
         if not tags:
@@ -254,10 +268,11 @@ class Localizer:
         observations, rejected = self._observations(tags, tag_map)
         if method == Method.PNP:
             if prior is None:
-                prior = self._last_map_T_camera
+                prior = self.last_map_T_camera
             result = self._pnp(observations, rejected, prior)
             if result.ok:
                 self._last_map_T_camera = result.map_T_camera.copy()
+                self._frames_since_fix = 0
             return result
         return self._trilaterate(observations, rejected)
 

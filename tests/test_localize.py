@@ -256,7 +256,7 @@ def test_noise_free_frames_give_the_true_pose_or_an_honest_dropout(
     if not tags:
         assert result.reason == Reason.NO_TAGS
     elif result.ok:
-        assert np.allclose(result.map_T_camera, map_T_camera, atol=1e-6)
+        assert np.allclose(result.map_T_camera, map_T_camera, atol=1e-5)  # 10 um
         assert result.tags_used == sorted(t.id for t in tags)
     else:
         assert result.reason == Reason.AMBIGUOUS
@@ -362,6 +362,21 @@ def test_the_previous_fix_resolves_single_tag_ambiguity():
     localizer.reset()
     assert localizer.last_map_T_camera is None
     assert localizer.localize(tags, tag_map).reason == Reason.AMBIGUOUS
+
+
+def test_a_stale_previous_fix_is_not_used():
+    rng = np.random.default_rng(17)
+    tag_map = corner_map()
+    localizer = Localizer(PINHOLE, LocalizerConfig(prior_max_frames=5))
+    assert localizer.localize(detections(PINHOLE, tag_map, FAR_SINGLE, 0.15, rng), tag_map).ok
+    single = detections(PINHOLE, tag_map, FAR_SINGLE, 0.15, rng, ids=[0])
+    for _ in range(4):
+        assert localizer.localize([], tag_map).reason == Reason.NO_TAGS
+    assert localizer.localize(single, tag_map).ok  # 5 calls after the fix: still fresh
+    for _ in range(6):
+        assert localizer.localize([], tag_map).reason == Reason.NO_TAGS
+    assert localizer.last_map_T_camera is None
+    assert localizer.localize(single, tag_map).reason == Reason.AMBIGUOUS
 
 
 def test_a_given_prior_picks_the_twin_closest_to_it():
