@@ -435,6 +435,7 @@ class Agent:
             self.link.publish("status", msg)
             if self.recorder is not None:
                 self.recorder.write_status(msg)
+                self.recorder.flush()
         except Exception as exc:  # status must not stop the loop (a closed session, a full disk)
             self.counters["status_errors"] += 1
             log.warning("status not published: %s", exc)

@@ -250,6 +250,11 @@ class RecordingWriter:
             "depth", json.dumps({"stamp": stamp, "depth": depth, "source": source}).encode()
         )
 
+    def flush(self) -> None:
+        """Write out the chunk in progress, so a crash loses at most what came since."""
+        if self._file is not None:
+            self._writer.flush()
+
     def close(self) -> None:
         if self._file is None:
             return
@@ -305,61 +310,70 @@ def _decode_image(payload: dict[str, Any], path: Path) -> np.ndarray:
     return image
 
 
-def _open_reader(path: Path):
-    from mcap.reader import make_reader
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _records(path: Path) -> Iterator[Any]:
+    """Every record of the file in order, chunks decompressed. A file that was never
+    closed ends early: its records up to the damage are yielded, then it stops."""
+    from mcap.stream_reader import StreamReader
 
     try:
         stream = path.open("rb")
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read recording ({exc.strerror})") from None
-    try:
-        return stream, make_reader(stream)
-    except (McapError, struct.error, EOFError, ValueError) as exc:
-        stream.close()
-        raise DatasetError(f"{path}: not an MCAP recording ({exc})") from None
+    with stream:
+        if stream.read(8) != MCAP_MAGIC:
+            raise DatasetError(f"{path}: not an MCAP recording (bad magic)")
+        stream.seek(0)
+        try:
+            yield from StreamReader(stream).records
+        except (McapError, struct.error, EOFError, ValueError):
+            return  # the unfinished tail of a recording that was never closed
 
 
 def _iter_topic(path: Path, topic: str) -> Iterator[dict[str, Any]]:
-    stream, reader = _open_reader(path)
-    with stream:
-        try:
-            for _schema, _channel, message in reader.iter_messages(topics=[topic]):
-                yield json.loads(message.data)
-        except (McapError, ValueError, EOFError, OSError) as exc:
-            raise DatasetError(f"{path}: damaged recording ({exc})") from None
+    from mcap.records import Channel, Message
+
+    channels: set[int] = set()
+    for record in _records(path):
+        if isinstance(record, Channel) and record.topic == topic:
+            channels.add(record.id)
+        elif isinstance(record, Message) and record.channel_id in channels:
+            yield _json(record.data, path)
+
+
+def _json(data: bytes, path: Path) -> Any:
+    try:
+        return json.loads(data)
+    except ValueError:
+        raise DatasetError(f"{path}: a recorded message is not JSON") from None
 
 
 def _read_all(
     path: Path,
 ) -> tuple[dict[str, list[dict[str, Any]]], dict[str, str], dict[str, bytes]]:
     """(payloads by topic name, metadata 'tagdock', attachments by name)."""
+    from mcap.records import Attachment, Channel, Message, Metadata
+
     names = {v: k for k, v in TOPICS.items()}
     by_topic: dict[str, list[dict[str, Any]]] = {k: [] for k in TOPICS}
-    stream, reader = _open_reader(path)
+    channels: dict[int, str] = {}
     meta: dict[str, str] = {}
     attachments: dict[str, bytes] = {}
-    with stream:
-        try:
-            for _schema, channel, message in reader.iter_messages():
-                name = names.get(channel.topic)
-                if name is not None and name != "image":
-                    by_topic[name].append(json.loads(message.data))
-                elif name == "image":
-                    header = json.loads(message.data)
-                    header.pop("data", None)
-                    by_topic[name].append(header)
-        except (McapError, ValueError, EOFError, OSError) as exc:
-            # the damaged tail of a file that was never closed: keep what was read
-            if not by_topic["detections"] and not by_topic["image"]:
-                raise DatasetError(f"{path}: not a readable MCAP recording ({exc})") from None
-        try:
-            for record in reader.iter_metadata():
-                if record.name == "tagdock":
-                    meta = dict(record.metadata)
-            for record in reader.iter_attachments():
-                attachments[record.name] = bytes(record.data)
-        except (McapError, ValueError, EOFError, OSError):
-            pass  # no summary (an unclosed file): the camera comes from the status messages
+    for record in _records(path):
+        if isinstance(record, Channel) and record.topic in names:
+            channels[record.id] = names[record.topic]
+        elif isinstance(record, Message) and record.channel_id in channels:
+            name = channels[record.channel_id]
+            payload = _json(record.data, path)
+            if name == "image":
+                payload.pop("data", None)
+            by_topic[name].append(payload)
+        elif isinstance(record, Metadata) and record.name == "tagdock":
+            meta = dict(record.metadata)
+        elif isinstance(record, Attachment):
+            attachments[record.name] = bytes(record.data)
     return by_topic, meta, attachments
 
 

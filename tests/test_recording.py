@@ -157,3 +157,27 @@ def test_bad_recordings_are_rejected_with_a_reason(tmp_path):
         open_recording(nocam)
     with pytest.raises(DatasetError, match="no such recording"):
         open_recording(tmp_path / "missing.mcap")
+
+
+def test_a_recording_that_was_never_closed_still_reads_back(tmp_path):
+    """An agent killed mid-run: everything flushed so far is there; the camera model
+    comes from the status messages since the summary (and its metadata) is missing."""
+    path = tmp_path / "crash.mcap"
+    rec = RecordingWriter(path)
+    for k, stamp in enumerate(STAMPS[:3]):
+        rec.write_detections(DetectionsMsg.from_detections(stamp, k, [detection(k)]))
+    rec.write_status(
+        StatusMsg(
+            stamp=STAMPS[2],
+            fps=1.0,
+            latency_ms=1.0,
+            camera=LinkState(state="ok"),
+            mavlink=LinkState(state="off"),
+            camera_model=CAMERA.to_json_dict(),
+        )
+    )
+    rec.flush()
+    rec.write_detections(DetectionsMsg.from_detections(STAMPS[3], 3, [detection(3)]))
+    ds = open_recording(path)  # rec is never closed
+    assert ds.camera == CAMERA
+    assert [d["stamp"] for d in ds.detections] == STAMPS[:3]
