@@ -68,7 +68,8 @@ class CameraModel:
 
     def distort_normalized(self, normalized: np.ndarray) -> np.ndarray:
         """Pixels (N, 2) of ideal normalized image coordinates (x/z, y/z)."""
-        xy = np.asarray(normalized, dtype=float).reshape(-1, 1, 2)
+        # contiguous: cv2.fisheye misreads strided input (e.g. xy[::4])
+        xy = np.ascontiguousarray(np.asarray(normalized, dtype=float).reshape(-1, 1, 2))
         if len(xy) == 0:
             return np.zeros((0, 2))
         if self.model == "fisheye":
@@ -80,7 +81,7 @@ class CameraModel:
 
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Ideal normalized coordinates (N, 2) of distorted pixels (N, 2)."""
-        uv = np.asarray(pixels, dtype=float).reshape(-1, 1, 2)
+        uv = np.ascontiguousarray(np.asarray(pixels, dtype=float).reshape(-1, 1, 2))
         if len(uv) == 0:
             return np.zeros((0, 2))
         if self.model == "fisheye":

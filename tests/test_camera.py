@@ -65,6 +65,18 @@ def test_project_then_undistort_round_trip(model):
     np.testing.assert_allclose(cam.undistort_pixels(pixels), pts[:, :2], atol=1e-7)
 
 
+@pytest.mark.parametrize("model", ["pinhole", "fisheye"])
+def test_strided_input_projects_like_contiguous(model):
+    dist = GOOD["distortion"] if model == "pinhole" else [0.05, -0.01, 0.002, 0.0]
+    cam = parse_camera({**GOOD, "model": model, "distortion": dist})
+    xy = np.random.default_rng(1).uniform(-0.5, 0.5, (40, 2))
+    np.testing.assert_allclose(
+        cam.distort_normalized(xy[::4]), cam.distort_normalized(xy[::4].copy())
+    )
+    pixels = cam.distort_normalized(xy)
+    np.testing.assert_allclose(cam.undistort_pixels(pixels[::3]), xy[::3], atol=1e-7)
+
+
 def test_pinhole_projection_matches_formula():
     cam = CameraModel(640, 480, 500.0, 510.0, 320.0, 240.0)
     assert cam.project([[0.1, -0.2, 2.0]]) == pytest.approx(np.array([[345.0, 189.0]]))
