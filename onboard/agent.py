@@ -329,13 +329,22 @@ class Agent:
             try:
                 new_map = self.check_map(payload)
             except MapError as exc:
-                self.counters["maps_rejected"] += 1
-                self.counters["bad_messages"] += 1
-                self.map_error = str(exc)
-                self.last_error = self.map_error
-                log.warning("map rejected, keeping the current one: %s", exc)
+                self._reject_map(str(exc))
+                continue
+            except RecursionError:
+                self._reject_map(f"map on {self.link.keys['map']}: JSON nested too deeply")
+                continue
+            except Exception as exc:  # no payload may stop the agent
+                self._reject_map(f"map on {self.link.keys['map']}: unreadable ({exc!r:.200})")
                 continue
             self.install_map(new_map, persist=True)
+
+    def _reject_map(self, reason: str) -> None:
+        self.counters["maps_rejected"] += 1
+        self.counters["bad_messages"] += 1
+        self.map_error = reason
+        self.last_error = reason
+        log.warning("map rejected, keeping the current one: %s", reason)
 
     def check_map(self, payload: bytes) -> TagMap:
         new_map = loads_map(payload, f"map on {self.link.keys['map']}")

@@ -236,10 +236,11 @@ def test_maps_are_swapped_rejected_and_persisted(dataset, listener, tmp_path):
         assert listener.wait(lambda: listener.poses[-1].status == "fix")
 
         listener.push_map(b"\x00\xffnot a map")  # garbage
+        listener.push_map(b"[" * 100_000)  # deep enough for a RecursionError in json
         bad = json.loads(versioned(map_gt, 8))
         bad["tags"].append(dict(bad["tags"][0]))  # a duplicate id
         listener.push_map(json.dumps(bad).encode())
-        assert listener.wait(lambda: listener.status[-1].counters.get("maps_rejected") == 2)
+        assert listener.wait(lambda: listener.status[-1].counters.get("maps_rejected") == 3)
         last = listener.status[-1]
         assert last.map_version == 7  # the current map stays
         assert "duplicate" in last.map_error
