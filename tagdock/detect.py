@@ -69,6 +69,8 @@ REFINE_MODES = ("edge", "subpix", "none")
 # 0.45 pixel (of the image they were found in) inside the true edge (measured
 # on exact synthetic tags); the edge fit starts from quads moved out by this.
 QUAD_SHRINK_PX = 0.45
+# weight of the Laplacian added to the cell values before reading bits
+DECODE_SHARPENING = 0.25
 # the edge fit stops early once no corner moves more than this (pixels)
 CONVERGED_PX = 0.01
 # at most this many undecoded quads per frame are re-read at full resolution
@@ -507,8 +509,16 @@ def decode_quads(
     threshold = 0.5 * (white + black)
     contrast_ok = white - black > 8.0
     inner = slice(1 + border_bits, 1 + border_bits + bits)
+    # blur pulls a lone cell toward its neighbours: sharpen the cell values
+    # (AprilTag 3's decode_sharpening) before thresholding
+    padded = np.pad(values, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    laplacian = 4.0 * values - (
+        padded[:, :-2, 1:-1] + padded[:, 2:, 1:-1] + padded[:, 1:-1, :-2] + padded[:, 1:-1, 2:]
+    )
+    sharp = values + DECODE_SHARPENING * laplacian
     for i in np.flatnonzero(contrast_ok):
         cell_bits = values[i] > threshold[i]
+        cell_bits[inner, inner] = sharp[i, inner, inner] > threshold[i]
         bright_border = np.mean(cell_bits[border])
         plausible[i] = bright_border <= 0.35
         if bright_border > 0.2:

@@ -209,16 +209,16 @@ def test_corner_order_and_accuracy_against_apriltag3_on_real_photos(shared_data)
             # the order: any other rolling of the corners is off by about a tag side
             for shift in (1, 2, 3):
                 rolled = np.linalg.norm(np.roll(ours.corners, shift, axis=0) - ref, axis=1)
-                assert rolled.mean() > 0.3 * ours.side_px > err.mean() + 3.0
+                assert rolled.mean() > max(0.5 * ours.side_px, 4.0 * err.mean())
     errors, unshifted = np.concatenate(errors), np.concatenate(unshifted)
-    # 15-45 px tags on 800 x 533 JPEGs: AprilTag lists 47, cv2.aruco's defaults
-    # find 42, we find 61 at full resolution, 40 of them in AprilTag's list
+    # 12-45 px tags on 800 x 533 JPEGs: AprilTag lists 47, cv2.aruco's defaults
+    # find 42, we find 59 at full resolution, 44 of them in AprilTag's list
     assert found >= found_aruco
-    assert matched >= 35
+    assert matched >= 38
     # AprilTag's corners here are unrefined (refine_edges=0): we agree to
-    # 0.3 px median, 0.7 px p90
+    # 0.32 px median, 0.87 px p90 (a few small tags differ by 1-4 px)
     assert np.median(errors) < 0.4
-    assert np.percentile(errors, 90) < 0.9
+    assert np.percentile(errors, 90) < 1.0
     # and the half-pixel convention is real: without it the agreement is 0.65 px
     assert np.median(unshifted) > np.median(errors) + 0.2
 
@@ -378,6 +378,54 @@ def test_tank_corner_sim_meets_the_corner_target():
     assert seen >= 20
     assert found == seen
     assert np.median(np.concatenate(errors)) <= 0.12
+
+
+def _aruco_defaults(grey: np.ndarray) -> dict[int, np.ndarray]:
+    detector = cv2.aruco.ArucoDetector(
+        cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_36h11),
+        cv2.aruco.DetectorParameters(),
+    )
+    corners, ids, _ = detector.detectMarkers(grey)
+    if ids is None:
+        return {}
+    return {
+        int(i): np.roll(c.reshape(4, 2), -2, axis=0)
+        for c, i in zip(corners, ids.ravel(), strict=True)
+    }
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("scene_name", "size"),
+    [("dock", (640, 480)), ("tank_large", (640, 480)), ("tank_corner", (1280, 720))],
+)
+def test_recall_at_least_cv2_aruco_defaults_on_the_sim(scene_name, size):
+    """Visible tags found with the right id and all corners within 3 px: ours
+    (decimated quad search) against cv2.aruco's defaults (full resolution)."""
+    sim = pytest.importorskip("tagdock.sim")
+    sc = sim.get_scene(scene_name)
+    camera = sc.camera_for(*size)
+    detector = Detector(camera, sc.spec)
+    ours = theirs = seen = 0
+    for k, (_, map_T_camera) in enumerate(sc.trajectory(6, seed=1)):
+        image = sim.render(sc, camera, map_T_camera, np.random.default_rng(k))
+        grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+        ids = sim.visible_tags(sc, camera, map_T_camera, min_side_px=10)
+        truth = {i: sim.project_tag_corners(sc.tag_map[i], camera, map_T_camera) for i in ids}
+        seen += len(truth)
+        for found, counter in (
+            ({d.id: d.corners for d in detector.detect(grey).tags}, "ours"),
+            (_aruco_defaults(grey), "theirs"),
+        ):
+            hits = sum(
+                1 for i, c in found.items() if i in truth and np.abs(c - truth[i]).max() < 3.0
+            )
+            if counter == "ours":
+                ours += hits
+            else:
+                theirs += hits
+    assert seen >= 12
+    assert ours >= theirs
 
 
 # ----------------------------------------------------------------------------- tags and poses
