@@ -270,6 +270,11 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--jpeg", type=int, metavar="Q", help="write JPEG images of this quality (1-100), not PNG"
     )
+    p.add_argument(
+        "--clean",
+        action="store_true",
+        help="geometry only: no haze, colour cast, blur, noise or particles (for accuracy checks)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(run=_run_sim)
 
@@ -277,6 +282,7 @@ def _add_sim(sub: argparse._SubParsersAction) -> None:
 def _run_sim(args: argparse.Namespace) -> int:
     from tagdock.errors import SimError
     from tagdock.sim import write_dataset
+    from tagdock.sim.render import RenderOptions
 
     if args.frames < 1:
         raise SimError(f"--frames must be at least 1, got {args.frames}")
@@ -290,6 +296,7 @@ def _run_sim(args: argparse.Namespace) -> int:
         width=args.width,
         height=args.height,
         jpeg_quality=args.jpeg,
+        options=RenderOptions.clean() if args.clean else None,
         progress=not args.no_progress,
     )
     details = ", ".join(f"{k} {v}" for k, v in summary.items() if not isinstance(v, dict | list))
@@ -484,7 +491,12 @@ def _run_map(args: argparse.Namespace) -> int:
         family=dataset.spec.family,
         covariances=not args.no_covariance,
     )
-    with _progress(1000, "map", not args.no_progress) as bar:
+    from tqdm import tqdm
+
+    bar_format = "{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]"
+    with tqdm(
+        total=1000, desc="map", bar_format=bar_format, disable=args.no_progress, file=sys.stderr
+    ) as bar:
 
         def progress(fraction: float) -> None:
             bar.update(max(0, round(1000 * fraction) - bar.n))
@@ -499,11 +511,11 @@ def _run_map(args: argparse.Namespace) -> int:
     if args.report:
         write_text_atomic(Path(args.report), json.dumps(r, indent=2) + "\n")
     gauge = f"anchor tag {r['anchor']}" if r["anchor"] is not None else "the prior map"
-    rms = r["reprojection_rms_px"]
+    rms = "n/a" if r["reprojection_rms_px"] is None else f"{r['reprojection_rms_px']:.3f} px"
     _say(
         f"map ({r['factors']} factors): {len(r['tags_mapped'])} tags from {r['frames']} frames "
         f"({r['keyframes']} keyframes, {r['measurements']} measurements), gauge {gauge}; "
-        f"reprojection RMS {rms:.3f} px, {len(r['rejected'])} rejected; "
+        f"reprojection RMS {rms}, {len(r['rejected'])} rejected; "
         f"{r['timings']['total_s']:.2f} s → {args.out}"
     )
     for e in r["excluded"]:

@@ -78,6 +78,9 @@ MAX_VOTING_VIEWS = 40
 # iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
 # incremental map within half a millimetre of the batch one.
 ISAM2_RELINEARIZE_THRESHOLD = 0.002
+# Marginal covariances are scaled by the a-posteriori variance factor when the
+# graph has at least this many degrees of freedom.
+MIN_VARIANCE_DOF = 20
 # Initialization: a placed tag reprojecting worse than this is not used to refine a
 # camera, and costs at most the cap when the IPPE twins compete.
 LOCALIZE_INLIER_PX = 5.0
@@ -94,7 +97,10 @@ class MappingConfig:
     either a tag the last keyframe did not see, or the camera moved more than
     ``keyframe_translation`` metres or ``keyframe_rotation_deg`` degrees since it.
     A single-tag pose whose reprojection-error ratio (chosen / twin) exceeds
-    ``max_ambiguity`` is ambiguous. After optimizing, measurements reprojecting
+    ``max_ambiguity`` is ambiguous. The tag covariances are the marginals scaled
+    by the a-posteriori variance factor (the corner noise the residuals show over
+    ``corner_sigma_px``, squared), so they hold whatever the detector's real
+    noise. After optimizing, measurements reprojecting
     worse than ``reject_px`` (RMS over the four corners) are rejected and the
     graph is solved again without them.
     """
@@ -932,6 +938,14 @@ def _assemble(
         per_tag.setdefault(m.tag, []).append(float(e))
     out_tags: dict[int, Tag] = dict(prior.tags) if prior is not None else {}
     observed = set(per_tag)
+    # a-posteriori variance factor: the corner noise the residuals actually show,
+    # relative to corner_sigma_px; the marginals are scaled by it
+    finite = errors[np.isfinite(errors)]
+    dof = 8 * len(finite) - 6 * len({m.keyframe for m in measurements}) - 6 * len(observed) + 6
+    variance_factor = None
+    if dof >= MIN_VARIANCE_DOF:
+        variance_factor = float(4.0 * np.sum(finite**2) / (config.corner_sigma_px**2 * dof))
+        covariances = {j: c * variance_factor for j, c in covariances.items()}
     for j, map_T_tag in tags.items():
         if j not in observed:
             continue
@@ -971,6 +985,7 @@ def _assemble(
         "tags_mapped": sorted(observed),
         "excluded": excluded,
         "disconnected_groups": groups,
+        "variance_factor": variance_factor,
         "reprojection_rms_px": _finite(np.sqrt(np.mean(all_errors**2)))
         if len(all_errors)
         else None,
@@ -1098,6 +1113,14 @@ class Mapper:
                 new.append(
                     _Measurement(kf.index, i, d, _pick_twin(d, camera_T_map @ self._tags[i]))
                 )
+                continue
+            if self.prior is not None and i in self.prior:  # surveyed: placed where it is
+                map_T_tag = self.prior[i].map_T_tag
+                self._tags[i] = map_T_tag
+                graph.push_back(_gauge_factors({i: map_T_tag}, self.prior))
+                values.insert(self._builder.tag_values(i, d.size, map_T_tag))
+                graph.push_back(self._builder.tag_factors(i, d.size, values))
+                new.append(_Measurement(kf.index, i, d, _pick_twin(d, camera_T_map @ map_T_tag)))
                 continue
             held = [*self._held.get(i, []), (kf.index, d)]
             views = [(self._cameras[k], det) for k, det in held]

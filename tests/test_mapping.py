@@ -9,10 +9,9 @@ measurements a perfect detector with that corner noise would give.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -204,20 +203,26 @@ def test_batch_recovers_known_map(corner_frames, factors):
 
 
 def test_covariances_are_honest(corner_frames):
-    """Marginal sigmas of tag positions are the size of the actual errors."""
+    """Marginal sigmas of tag positions are the size of the actual errors, whatever
+    corner_sigma_px says (0.5 px; the detections have 0.3 px)."""
     truth = corner_scene()
-    result = build_map(corner_frames, CAMERA, MappingConfig(corner_sigma_px=0.3))
-    acc = map_error(result.tag_map, truth)
-    ratios = []
-    for tag_id, err in zip(acc.ids, acc.position_errors, strict=True):
+    result = build_map(corner_frames, CAMERA, MappingConfig(corner_sigma_px=0.5))
+    assert 0.25 < result.report["variance_factor"] < 0.5  # (0.3 / 0.5)^2 = 0.36
+    # the map is in the anchor's frame and so are the marginals: compare there
+    anchor_T_map = invert(truth[0].map_T_tag)
+    chi2 = []
+    for tag_id in truth.ids:
         tag = result.tag_map[tag_id]
         assert tag.covariance.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(tag.covariance) > -1e-15)
         assert tag.extra["observations"] > 0
-        if tag_id != 0:
-            ratios.append(err / math.sqrt(np.trace(tag.covariance[3:, 3:])))
-    # errors are measured after a best-fit alignment, so slightly below the marginal sigma
-    assert 0.15 < float(np.median(ratios)) < 2.0, ratios
+        if tag_id == 0:
+            continue
+        true_t = (anchor_T_map @ truth[tag_id].map_T_tag)[:3, 3]
+        v = tag.map_T_tag[:3, :3].T @ (true_t - tag.position)  # tangent, tag frame
+        chi2.append(float(v @ np.linalg.solve(tag.covariance[3:, 3:], v)))
+    # 12 tags, 3 dof each: mean chi^2 about 3 when the covariances are honest
+    assert 1.0 < float(np.mean(chi2)) < 8.0, chi2
     # tags far from the anchor are less certain than the anchor's neighbours
     sig = {j: np.trace(result.tag_map[j].covariance[3:, 3:]) for j in result.tag_map.ids}
     assert sig[12] > sig[1]
@@ -373,7 +378,7 @@ def test_progress_is_monotone(corner_frames):
     seen = []
     build_map(corner_frames, CAMERA, progress=seen.append)
     assert seen[-1] == 1.0
-    assert all(0.0 <= a <= b <= 1.0 for a, b in zip(seen, seen[1:], strict=False))
+    assert all(0.0 <= a <= b <= 1.0 for a, b in itertools.pairwise(seen))
 
 
 # --- incremental -----------------------------------------------------------------------
@@ -401,6 +406,18 @@ def test_mapper_agrees_with_batch(corner_frames):
     assert report["timings"]["updates"] > 0
 
 
+def test_mapper_with_prior_map(corner_frames):
+    truth = corner_scene()
+    prior = TagMap({j: truth[j] for j in (0, 2, 6, 11)})
+    mapper = Mapper(CAMERA, MappingConfig(), prior=prior)
+    for stamp, tags in corner_frames:
+        mapper.add_frame(stamp, tags)
+    out = mapper.current_map()
+    assert out.ids == truth.ids
+    for j in truth.ids:  # in the prior's frame, no alignment
+        assert np.linalg.norm(out[j].position - truth[j].position) < 0.006, j
+
+
 def test_mapper_moves_old_tags_after_reoptimization():
     """Tags are variables of the same graph as the cameras: a later view that pins
     the far tags also corrects the earlier estimate of tags placed with drift."""
@@ -418,10 +435,173 @@ def test_mapper_moves_old_tags_after_reoptimization():
     assert map_error(late, truth).position_mean <= map_error(early, truth).position_mean + 1e-3
 
 
-# --- command line -------------------------------------------------------------------------
+# --- datasets and the command line ----------------------------------------------------
 
 
-def _run_cli(*args):
-    return subprocess.run(
-        [sys.executable, "-m", "tagdock.cli", *args], capture_output=True, text=True, timeout=300
+def test_recorded_detections_map_like_live_ones(corner_frames, tmp_path):
+    """A recording carries detection payloads instead of images."""
+    from tagdock.dataset import Dataset
+    from tagdock.detect import TagSpec
+    from tagdock.mapping import dataset_frames
+    from tagdock.messages import DetectionsMsg
+
+    payloads = [
+        json.loads(DetectionsMsg.from_detections(stamp, k, tags).model_dump_json())
+        for k, (stamp, tags) in enumerate(corner_frames)
+    ]
+    recording = Dataset(tmp_path / "rec.mcap", CAMERA, TagSpec(), [], detections=payloads)
+    frames = dataset_frames(recording)
+    assert len(frames) == len(corner_frames)
+    from_recording = build_map(frames, CAMERA)
+    direct = build_map(corner_frames, CAMERA)
+    for j in direct.tag_map.ids:
+        d = from_recording.tag_map[j].position - direct.tag_map[j].position
+        assert np.linalg.norm(d) < 1e-6
+
+
+def test_cli_defaults_match_the_config():
+    from dataclasses import fields
+
+    from tagdock.cli import MAP_DEFAULTS
+
+    defaults = {f.name: f.default for f in fields(MappingConfig)}
+    for name, value in MAP_DEFAULTS.items():
+        assert defaults[name] == value, name
+
+
+def test_cli_help_explains_every_flag(capsys):
+    from tagdock.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["map", "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for flag in ("--out", "--anchor", "--prior", "--factors", "--report", "--robust", "--reject"):
+        assert flag in text
+    assert "(default: corners)" in text
+
+
+def _blank_dataset(path, frames=3):
+    from tagdock.dataset import DatasetWriter
+    from tagdock.detect import TagSpec
+
+    writer = DatasetWriter(path, CameraModel(160, 120, 100.0, 100.0, 79.5, 59.5), TagSpec())
+    for k in range(frames):
+        writer.add(float(k), np.full((120, 160), 128, dtype=np.uint8))
+    writer.close()
+    return path
+
+
+def test_cli_no_tags_is_one_line_and_writes_nothing(tmp_path, capsys):
+    from tagdock.cli import main
+
+    out = tmp_path / "map.json"
+    code = main(["map", str(_blank_dataset(tmp_path / "ds")), "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0
+    assert err[-1] == "tagdock: no tags were detected in any frame"
+    assert "Traceback" not in "\n".join(err)
+    assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def small_tank(sim_dataset):
+    return sim_dataset("tank_corner", 150, seed=3)  # shared with the remap and server tests
+
+
+def test_cli_maps_a_rendered_dataset(small_tank, tmp_path, capsys):
+    from tagdock.cli import main
+    from tagdock.dataset import open_dataset
+    from tagdock.tagmap import load_map
+
+    out, report_path = tmp_path / "map.json", tmp_path / "report.json"
+    code = main(
+        ["map", str(small_tank), "--out", str(out), "--report", str(report_path), "--no-progress"]
     )
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "map (corners factors)" in err and "vs map_gt.json" in err
+    tag_map = load_map(out)
+    report = json.loads(report_path.read_text())
+    assert report["tags_mapped"] == tag_map.ids
+    truth = open_dataset(small_tank).map_gt
+    acc = map_error(tag_map, truth)
+    assert len(acc.ids) >= 6
+    assert acc.position_mean < 0.003, acc.position_errors
+    assert acc.rotation_mean_deg < 0.5
+    for tag in tag_map.tags.values():
+        assert tag.covariance is not None and tag.extra["observations"] > 0
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--anchor", "29"], "tagdock: anchor tag 29 is never seen"),
+        (["--prior", "PRIOR25"], "family"),
+        (["--prior", "BROKEN"], "tagdock: "),
+    ],
+)
+def test_cli_bad_input(small_tank, tmp_path, capsys, extra, message):
+    from tagdock.cli import main
+
+    (tmp_path / "broken.json").write_text("{not json")
+    save_map(TagMap({0: _wall_tag(0, 0, 0)}, family="tag25h9"), tmp_path / "p25.json")
+    extra = [
+        {"PRIOR25": str(tmp_path / "p25.json"), "BROKEN": str(tmp_path / "broken.json")}.get(a, a)
+        for a in extra
+    ]
+    out = tmp_path / "map.json"
+    code = main(["map", str(small_tank), "--out", str(out), "--no-progress", *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0
+    assert err[-1].startswith("tagdock: ") and message in err[-1]
+    assert not out.exists()
+
+
+# --- rendered scenes against the targets ----------------------------------------------------
+
+
+def _map_and_localize(path):
+    from tagdock.dataset import open_dataset
+    from tagdock.evaluate import trajectory_error
+    from tagdock.localize import Localizer
+    from tagdock.mapping import dataset_frames
+
+    dataset = open_dataset(path)
+    frames = list(dataset_frames(dataset))
+    result = build_map(frames, dataset.camera, MappingConfig(family=dataset.spec.family))
+    acc = map_error(result.tag_map, dataset.map_gt)
+    localizer = Localizer(dataset.camera)
+    poses = []
+    for stamp, tags in frames:
+        fix = localizer.localize(tags, result.tag_map, method="pnp")
+        if fix.status == "fix":
+            poses.append((stamp, fix.map_T_camera))
+    return result, acc, trajectory_error(poses, dataset.groundtruth), len(poses) / len(frames)
+
+
+@pytest.mark.slow
+def test_tank_corner_targets(sim_dataset):
+    result, acc, traj, fixes = _map_and_localize(sim_dataset("tank_corner", 150, seed=3))
+    seen = {int(k) for k in result.report["tags"]}
+    assert set(acc.ids) == seen and not result.report["excluded"]
+    assert acc.position_mean <= 0.003 and acc.position_max <= 0.010, acc.position_errors
+    # 0.3 degrees is the target at the scene's 1280x720 (0.07 measured there); these
+    # 640x480 images halve every tag's size in pixels
+    assert acc.rotation_mean_deg <= 0.5
+    assert traj.position_rmse <= 0.005
+    assert fixes > 0.9
+
+
+@pytest.mark.slow
+def test_dock_targets(sim_dataset):
+    _, acc, traj, _ = _map_and_localize(sim_dataset("dock", 120, seed=1))
+    assert acc.position_mean <= 0.004, acc.position_errors
+    assert traj.position_rmse <= 0.005
+
+
+@pytest.mark.slow
+def test_sparse_wall_targets(sim_dataset):
+    result, acc, _, _ = _map_and_localize(sim_dataset("sparse_wall", 120, seed=1))
+    assert acc.missing == [], result.report["excluded"]
+    assert acc.position_mean <= 0.010, acc.position_errors
