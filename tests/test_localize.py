@@ -219,6 +219,50 @@ def test_covariance_is_consistent_through_lens_distortion(camera):
     assert 4.7 < np.mean(nees) < 7.3  # std of an 80-trial chi2(6) mean: 0.39
 
 
+RADTAN4 = CameraModel(640, 480, 480.0, 482.0, 322.0, 236.0, distortion=(-0.2, 0.05, 0.001, -0.0005))
+
+
+@pytest.mark.parametrize("camera", [PINHOLE, RADTAN4], ids=["pinhole", "radtan"])
+def test_covariance_matches_gtsam_marginals(camera):
+    """The same corners as GTSAM projection factors on a Pose3 with known landmarks:
+    the same optimum, and GTSAM's marginal equals our covariance (so the order and
+    the frame of the tangent are GTSAM's)."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    pixel_noise = gtsam.noiseModel.Isotropic.Sigma(2, 0.2)
+    known_point = gtsam.noiseModel.Isotropic.Sigma(3, 1e-7)
+    rng = np.random.default_rng(21)
+    tag_map = corner_map()
+    tags = detections(camera, tag_map, POSES[1], 0.2, rng)
+    config = LocalizerConfig(sigma_px=0.2, inflate_covariance=False)
+    result = Localizer(camera, config).localize(tags, tag_map)
+
+    if camera.is_distorted:
+        k1, k2, p1, p2 = camera.distortion
+        K = gtsam.Cal3DS2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy, k1, k2, p1, p2)
+        factor = gtsam.GenericProjectionFactorCal3DS2
+    else:
+        K = gtsam.Cal3_S2(camera.fx, camera.fy, 0.0, camera.cx, camera.cy)
+        factor = gtsam.GenericProjectionFactorCal3_S2
+    graph = gtsam.NonlinearFactorGraph()
+    initial = gtsam.Values()
+    j = 0
+    for tag in tags:
+        for corner_map_xyz, pixel in zip(tag_map[tag.id].corners_map(), tag.corners, strict=True):
+            graph.add(factor(pixel, pixel_noise, X(0), L(j), K))
+            graph.add(gtsam.PriorFactorPoint3(L(j), corner_map_xyz, known_point))
+            initial.insert(L(j), corner_map_xyz)
+            j += 1
+    initial.insert(X(0), gtsam.Pose3(POSES[1]))
+    optimized = gtsam.LevenbergMarquardtOptimizer(graph, initial).optimize()
+    map_T_camera = optimized.atPose3(X(0)).matrix()
+    assert np.allclose(map_T_camera, result.map_T_camera, atol=1e-7)
+    covariance = gtsam.Marginals(graph, optimized).marginalCovariance(X(0))
+    scale = np.sqrt(np.outer(np.diag(covariance), np.diag(covariance)))
+    assert np.allclose(result.covariance / scale, covariance / scale, atol=2e-3)
+
+
 def test_reasons_match_the_wire_messages():
     from tagdock.messages import DROPOUT_REASONS
 
