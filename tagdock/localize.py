@@ -248,7 +248,8 @@ class Localizer:
         ``prior_map_T_camera`` (for example a pose propagated with the autopilot's
         attitude) replaces the previous fix as the tie-breaker between twin poses
         that the tags allow about equally well (see :class:`LocalizerConfig`); it
-        never moves a pose and never enters the fit.
+        never moves a pose and never enters the fit. Only its rotation is used, so
+        an attitude with any translation will do.
         Raises :class:`LocalizationError` only for bad arguments (unknown method,
         malformed prior); every frame yields a fix or a dropout.
         """
