@@ -120,6 +120,8 @@ class Agent:
         self._cpu = (time.monotonic(), _cpu_seconds())
         self._cpu_percent: float | None = None
         self._active_camera: CameraModel | None = None
+        self._previous_frame: int | None = None
+        self._last_fix_frame: int | None = None
         self._vision = None
         if mavlink is not None:
             from onboard.mavlink import VisionOutput, make_body_T_camera, make_ned_T_map
@@ -173,7 +175,9 @@ class Agent:
             return
         detections = pipeline.detector.detect(frame.image)
         t1 = time.perf_counter()
-        result = pipeline.localizer.localize(detections.tags, self.tag_map, self.settings.method)
+        result = pipeline.localizer.localize(
+            detections.tags, self.tag_map, self.settings.method, self._prior(frame)
+        )
         t2 = time.perf_counter()
         detections_msg = detections_payload(frame.stamp, frame.index, detections.tags)
         pose_msg = self._pose_msg(frame, result)
@@ -242,6 +246,14 @@ class Agent:
         self._active_camera = pipeline.camera
         return pipeline
 
+    def _prior(self, frame: CameraFrame) -> np.ndarray | None:
+        """After dropouts, the pose carried with the autopilot's attitude and depth
+        breaks single-tag ambiguities (after a fix the localizer uses that fix)."""
+        if self._vision is None or self._last_fix_frame == self._previous_frame:
+            return None
+        carried = self._vision.propagate(frame.stamp, frame.captured)
+        return None if carried is None else carried[0]
+
     def _pose_msg(self, frame: CameraFrame, result: LocalizationResult) -> PoseMsg:
         fields: dict[str, Any] = {
             "stamp": frame.stamp,
@@ -269,7 +281,9 @@ class Agent:
 
     def _count(self, result: LocalizationResult, pose: PoseMsg) -> None:
         self.counters["frames"] += 1
+        self._previous_frame = pose.frame
         if result.ok:
+            self._last_fix_frame = pose.frame
             self.counters["fixes"] += 1
         else:
             self.counters["dropouts"] += 1

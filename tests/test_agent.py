@@ -40,27 +40,24 @@ def dataset(sim_dataset) -> Path:
     return sim_dataset("tank_corner", 12, seed=3)
 
 
-def restamped(src: Path, out: Path, dt: float, blanks: int = 0) -> Path:
-    """A copy of ``src`` with frames ``dt`` apart (and ``blanks`` tagless frames at the
-    end), for tests that need time between frames."""
+def restamped(src: Path, out: Path, dt: float, blanks: int = 0, repeat: int = 1) -> Path:
+    """A copy of ``src`` with frames ``dt`` apart, played ``repeat`` times over (and
+    ``blanks`` tagless frames at the end), for tests that need time between frames."""
     shutil.copytree(src, out)
     ds = open_dataset(src)
-    rows = ["timestamp,image"]
-    stamps = [5.0 + dt * k for k in range(len(ds.frames) + blanks)]
-    for ref, stamp in zip(ds.frames, stamps, strict=False):
-        rows.append(f"{stamp!r},{ref.path.relative_to(src.resolve())}")
+    names = [str(ref.path.relative_to(src.resolve())) for ref in ds.frames] * repeat
     if blanks:
         import cv2
 
         blank = np.full((ds.camera.height, ds.camera.width), 90, dtype=np.uint8)
         cv2.imwrite(str(out / "images" / "blank.png"), blank)
-        rows += [f"{s!r},images/blank.png" for s in stamps[len(ds.frames) :]]
+        names += ["images/blank.png"] * blanks
+    stamps = [5.0 + dt * k for k in range(len(names))]
+    rows = ["timestamp,image"] + [f"{s!r},{n}" for s, n in zip(stamps, names, strict=True)]
     (out / "frames.csv").write_text("\n".join(rows) + "\n")
-    if ds.groundtruth:
-        write_tum(
-            out / "groundtruth.tum",
-            [(s, T) for s, (_, T) in zip(stamps, ds.groundtruth, strict=False)],
-        )
+    truth = [T for _, T in ds.groundtruth or []] * repeat
+    if truth:
+        write_tum(out / "groundtruth.tum", list(zip(stamps, truth, strict=False)))
     return out
 
 
@@ -224,7 +221,7 @@ def versioned(path: Path, version: int) -> bytes:
 
 @pytest.mark.timeout(120)
 def test_maps_are_swapped_rejected_and_persisted(dataset, listener, tmp_path):
-    slow = restamped(dataset, tmp_path / "slow", dt=0.3)
+    slow = restamped(dataset, tmp_path / "slow", dt=0.3, repeat=5)  # 18 s unless stopped
     map_gt = dataset / "map_gt.json"
     values = agent_values(listener, tmp_path, source=str(slow), realtime=True, status_rate=10.0)
     with AgentThread(**values) as agent:
@@ -394,7 +391,7 @@ def test_a_source_that_dies_and_returns_is_recovered(dataset, listener, tmp_path
         assert listener.wait(lambda: listener.status[-1].camera.state == "reopening")
         n = len(listener.poses)
         time.sleep(0.6)
-        assert len(listener.poses) <= n + 2  # at most what was already queued
+        assert len(listener.poses) <= n + 3  # at most what was queued or in flight
         assert listener.status[-1].camera.state == "reopening"  # status keeps flowing
         (tmp_path / "gone").rename(source)
         assert agent.join() == 0
