@@ -195,11 +195,13 @@ class Topside:
         self.vehicles: dict[str, VehicleLive] = {}
         self._lock = threading.Lock()
         self._counts = self.store.counts()
+        self._current: tuple[MapVersionInfo | None] | None = None
         self._publisher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="topside-publish")
         self.jobs = RemapJobs(self.store, on_done=self._on_remap_done, on_update=self._on_job)
         self.link: TopsideLink | None = None
         self.viewer: Any = None
         self.started = time.time()
+        self.closing = threading.Event()
         self._fallback_camera: dict[str, Any] | None = None
         if settings.camera is not None:
             from tagdock.camera import load_camera
@@ -225,6 +227,7 @@ class Topside:
             self.link = TopsideLink(self.settings, self).open()
 
     def stop(self) -> None:
+        self.closing.set()
         if self.link is not None:
             self.link.close()
         self.jobs.close()
@@ -348,7 +351,19 @@ class Topside:
     # --- actions (routes) --------------------------------------------------
 
     def store_current_version(self) -> int | None:
-        return self.store.current_version()
+        current = self._current_info()
+        return current.version if current else None
+
+    def _current_info(self) -> MapVersionInfo | None:
+        """The current map's listing, cached (status is asked for often; the
+        cache is dropped whenever the current map changes)."""
+        with self._lock:
+            cached = self._current
+        if cached is None:
+            cached = (self.store.current_info(),)
+            with self._lock:
+                self._current = cached
+        return cached[0]
 
     def upload_map(self, body: bytes, source: str = "upload") -> tuple[int, bool]:
         """Validate (MapError names the field), store as a new version, make it
@@ -356,8 +371,8 @@ class Topside:
         tag_map = loads_map(body, "uploaded map")
         version = self.store.add_map(body, source=source, tags=len(tag_map))
         self._count("maps")
-        published = self._send(version, body, self.settings.vehicle)
         self._map_changed(tag_map, version)
+        published = self._send(version, body, self.settings.vehicle)
         return version, published
 
     def publish_version(self, version: int, vehicle: str) -> bool:
@@ -381,6 +396,8 @@ class Topside:
         return True
 
     def _map_changed(self, tag_map: TagMap, version: int) -> None:
+        with self._lock:
+            self._current = None
         if self.viewer is not None:
             self.viewer.set_map(tag_map, version)
         self.hub.publish("map", json.dumps({"version": version, "tags": len(tag_map)}))
@@ -400,8 +417,8 @@ class Topside:
     def _on_remap_done(self, outcome: RemapOutcome) -> None:
         self._count("maps")
         if outcome.publish:
-            self._send(outcome.version, outcome.body, outcome.vehicle)
             self._map_changed(loads_map(outcome.body), outcome.version)
+            self._send(outcome.version, outcome.body, outcome.vehicle)
         else:
             self.hub.publish("map", json.dumps({"version": outcome.version, "current": False}))
 
@@ -431,15 +448,15 @@ class Topside:
                 dropouts=live.dropouts,
                 map_version=live.status.map_version if live.status else None,
             )
-        current = self.store.current_map()
+        current = self._current_info()
         link = self.link.state() if self.link is not None else {"open": False}
         return StatusResponse(
             vehicle=self.settings.vehicle,
             server_time=now,
             link=link,
             vehicles=vehicles,
-            map_version=current.info.version if current else None,
-            map_tags=current.info.tags if current else None,
+            map_version=current.version if current else None,
+            map_tags=current.tags if current else None,
             map_versions=counts.get("maps", 0),
             counts=counts,
             remap=self.jobs.active(),
@@ -587,9 +604,9 @@ def create_app(settings: TopsideSettings, topside: Topside | None = None) -> Fas
             try:
                 yield f"retry: 1000\nevent: status\ndata: {hello}\n\n".encode()
                 q = entry[1]
-                while not await request.is_disconnected():
+                while not topside.closing.is_set() and not await request.is_disconnected():
                     try:
-                        yield await asyncio.wait_for(q.get(), timeout=10.0)
+                        yield await asyncio.wait_for(q.get(), timeout=1.0)
                     except TimeoutError:
                         yield b": keep-alive\n\n"
             finally:
@@ -756,6 +773,19 @@ def static_file(name: str) -> Response:
 # --- entry point -------------------------------------------------------------
 
 
+class _Uvicorn(uvicorn.Server):
+    """uvicorn that ends the live event streams as soon as a stop is asked for
+    (open dashboards would otherwise hold the shutdown)."""
+
+    def __init__(self, config: uvicorn.Config, topside: Topside) -> None:
+        super().__init__(config)
+        self.topside = topside
+
+    def handle_exit(self, sig: int, frame: Any) -> None:
+        self.topside.closing.set()
+        super().handle_exit(sig, frame)
+
+
 def run(settings: TopsideSettings) -> int:
     """Start the parts (errors surface here, before serving), then serve until
     interrupted (Ctrl-C / SIGTERM)."""
@@ -771,8 +801,9 @@ def run(settings: TopsideSettings) -> int:
         port=settings.port,
         log_level=settings.log_level,
         access_log=False,
+        timeout_graceful_shutdown=2,
     )
-    server = uvicorn.Server(config)
+    server = _Uvicorn(config, topside)
     print(f"tagdock topside: dashboard on http://{settings.host}:{settings.port}/", file=sys.stderr)
     server.run()
     return 0 if server.started else 1
@@ -807,6 +838,7 @@ class ServerThread:
             port=self.settings.port,
             log_level=self.settings.log_level,
             access_log=False,
+            timeout_graceful_shutdown=2,
         )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, name="topside-http", daemon=True)
@@ -821,6 +853,7 @@ class ServerThread:
 
     def __exit__(self, *exc: object) -> None:
         if self._server is not None and self._thread is not None:
+            self.topside.closing.set()
             self._server.should_exit = True
             self._thread.join(timeout=20.0)
 
@@ -836,6 +869,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:  # e.g. the viewer port is taken
         print(f"tagdock topside: {exc.strerror or exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # uvicorn re-raises Ctrl-C after its clean shutdown
+        print("tagdock topside: stopped", file=sys.stderr)
+        return 0
 
 
 if __name__ == "__main__":

@@ -174,6 +174,17 @@ class Store:
         info = MapVersionInfo(version=v, created=created, source=source, tags=tags)
         return StoredMap(info=info, body=bytes(body), sha256=digest)
 
+    def current_info(self) -> MapVersionInfo | None:
+        """The current version's listing entry (without reading its body)."""
+        rows = self._query(
+            "SELECT version, created, source, tags FROM maps WHERE version = "
+            "(SELECT CAST(value AS INTEGER) FROM meta WHERE key = 'current_map')"
+        )
+        if not rows:
+            return None
+        v, c, s, t = rows[0]
+        return MapVersionInfo(version=v, created=c, source=s, tags=t)
+
     def current_map(self) -> StoredMap | None:
         version = self.current_version()
         return None if version is None else self.get_map(version)
