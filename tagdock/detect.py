@@ -94,13 +94,12 @@ class DetectorConfig:
     ``threshold_windows`` are the smallest and largest adaptive-threshold
     windows (odd, pixels of the decimated image; cv2.aruco thresholds and
     searches once per window, each one more costing about as much again);
-    None, the default, is (5, 5) at a decimation of 2 or more and (5, 9)
-    below. Below a decimation of 2 the quad search image is also smoothed
-    with a Gaussian of sigma ``presmooth * (2 - decimate)``: a 2x decimation
-    averages pixel noise away, and without it noise breaks the thin black
-    borders of small, hazy tags. With these defaults recall is at or above
-    cv2.aruco's three default windows on the simulated tanks and the real
-    photos.
+    None, the default, picks them by :meth:`windows`. Below a decimation of 2
+    the quad search image is also smoothed with a Gaussian of sigma
+    ``presmooth * (2 - decimate)``: a 2x decimation averages pixel noise
+    away, and without it noise breaks the thin black borders of small, hazy
+    tags. With these defaults recall is at or above cv2.aruco's three default
+    windows on the simulated tanks and the real photos.
     ``decode_rejected`` decodes the quads cv2.aruco could not read in the
     small image again at full resolution (keeps small tags when decimating).
     """
@@ -142,10 +141,14 @@ class DetectorConfig:
                 raise DetectionError(f"{name} must be a non-negative number, got {value!r}")
 
     def windows(self, decimate: float) -> tuple[int, int]:
-        """The adaptive-threshold windows used at a decimation."""
+        """The adaptive-threshold windows used at a decimation: by default 5
+        pixels of a 2x-decimated image, plus, below that decimation, the same
+        width in the less decimated image (5 still finds the smallest tags)."""
         if self.threshold_windows is not None:
             return self.threshold_windows
-        return (5, 5) if decimate >= 2.0 else (5, 9)
+        if decimate >= 2.0:
+            return (5, 5)
+        return (5, max(5, 2 * round(5.0 / decimate) - 1))
 
     def decimation(self, width: int, height: int) -> float:
         """The decimation used for a ``width`` x ``height`` image."""
