@@ -219,7 +219,9 @@ class DatasetCamera(Camera):
 
     live = False
 
-    def __init__(self, path: str | Path, realtime: bool = True, max_frame_failures: int = 3):
+    def __init__(
+        self, path: str | Path, realtime: bool = True, max_frame_failures: int = 3
+    ) -> None:
         self.path = Path(path)
         self.realtime = realtime
         self.max_frame_failures = max_frame_failures

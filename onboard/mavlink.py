@@ -212,11 +212,11 @@ def odometry(
     velocity_body: np.ndarray,
     velocity_covariance: np.ndarray | None = None,
 ) -> mavlink2.MAVLink_odometry_message:
-    """ODOMETRY in MAV_FRAME_LOCAL_FRD (here: NED) with body-frame velocity."""
+    """ODOMETRY in MAV_FRAME_LOCAL_FRD (here: NED) with body-frame velocity; an unknown
+    velocity covariance is sent as unknown (NaN first)."""
     x, y, z = (float(v) for v in pose.position)
     qx, qy, qz, qw = (float(v) for v in matrix_to_quaternion_xyzw(pose.ned_T_body[:3, :3]))
     vx, vy, vz = (float(v) for v in velocity_body)
-    vel_cov = np.zeros((6, 6)) if velocity_covariance is None else velocity_covariance
     return mavlink2.MAVLink_odometry_message(
         usec,
         mavlink2.MAV_FRAME_LOCAL_FRD,
@@ -232,11 +232,22 @@ def odometry(
         math.nan,
         math.nan,
         upper_triangle(pose.covariance),
-        upper_triangle(vel_cov),
+        upper_triangle(velocity_covariance),
         reset_counter % 256,
         mavlink2.MAV_ESTIMATOR_TYPE_VISION,
         quality(pose.covariance),
     )
+
+
+def velocity_covariance(previous: NedPose, pose: NedPose, dt: float) -> np.ndarray | None:
+    """Covariance of the body-frame velocity ``R.T @ (p - p_prev) / dt`` (the two fixes'
+    position errors independent); angular rates are not measured (variance 1e6)."""
+    if previous.covariance is None or pose.covariance is None:
+        return None
+    R = pose.ned_T_body[:3, :3]
+    out = np.diag([0.0, 0.0, 0.0, 1e6, 1e6, 1e6])
+    out[:3, :3] = R.T @ (previous.covariance[:3, :3] + pose.covariance[:3, :3]) @ R / dt**2
+    return out
 
 
 def heartbeat() -> mavlink2.MAVLink_heartbeat_message:
@@ -623,8 +634,11 @@ class VisionOutput:
             dt = stamp - t_prev
             if 0 < dt <= 1.0:
                 velocity_ned = (pose.position - prev.position) / dt
-                velocity_body = pose.ned_T_body[:3, :3].T @ velocity_ned
-                self.bridge.send(odometry(pose, usec, reset, velocity_body))
+                R = pose.ned_T_body[:3, :3]
+                velocity_body = R.T @ velocity_ned
+                self.bridge.send(
+                    odometry(pose, usec, reset, velocity_body, velocity_covariance(prev, pose, dt))
+                )
         self._previous = (stamp, pose)
         attitude, depth = self._at(captured)
         self.anchor = Anchor(stamp, pose, attitude, depth)

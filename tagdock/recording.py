@@ -135,7 +135,9 @@ def _foxglove_time(stamp: float) -> dict[str, int]:
     return {"sec": int(sec), "nsec": int(nsec)}
 
 
-def pose_in_frame(stamp: float, frame: int, map_T_camera: np.ndarray, frame_id: str = "map"):
+def pose_in_frame(
+    stamp: float, frame: int, map_T_camera: np.ndarray, frame_id: str = "map"
+) -> dict[str, Any]:
     """A foxglove.PoseInFrame dict (plus ``stamp`` and ``frame``)."""
     p, q = transform_to_pose(map_T_camera)
     return {

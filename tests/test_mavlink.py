@@ -326,6 +326,13 @@ def test_bridge_heartbeats_reads_attitude_depth_and_sends_fixes():
         assert wait_for(lambda: len(fake.of_type("ODOMETRY")) >= 2, 3, fake)
         odo = fake.of_type("ODOMETRY")[-1]
         assert odo.x == pytest.approx(fixes[-1][2].position[0], abs=1e-5)
+        (_, _, before), (_, _, last) = fixes[-2], fixes[-1]
+        R = last.ned_T_body[:3, :3]
+        velocity = R.T @ (last.position - before.position) / 0.1
+        np.testing.assert_allclose([odo.vx, odo.vy, odo.vz], velocity, rtol=1e-4, atol=1e-5)
+        vel_cov = from_upper_triangle(list(odo.velocity_covariance))
+        expected = R.T @ (before.covariance[:3, :3] + last.covariance[:3, :3]) @ R / 0.01
+        np.testing.assert_allclose(vel_cov[:3, :3], expected, rtol=1e-3)
 
         # the peer vanishes: reported, no crash; a new peer on the same port is picked up
         fake.close()
