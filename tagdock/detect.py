@@ -114,7 +114,7 @@ class DetectorConfig:
     presmooth: float = 0.8
     decode_rejected: bool = True
     edge_profiles: int = 16
-    edge_iterations: int = 3
+    edge_iterations: int = 2
 
     def __post_init__(self) -> None:
         if self.refine not in REFINE_MODES:
