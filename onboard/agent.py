@@ -464,12 +464,11 @@ class Agent:
             log.warning("status not published: %s", exc)
 
 
-def quaternion_xyzw(R: np.ndarray) -> list[float]:
+def quaternion_xyzw(R: np.ndarray | list[list[float]]) -> list[float]:
     """``[x, y, z, w]`` (w >= 0) of a rotation matrix; a fast scalar version of
     :func:`tagdock.geometry.matrix_to_quaternion_xyzw` for the per-frame payloads."""
-    m00, m01, m02 = float(R[0, 0]), float(R[0, 1]), float(R[0, 2])
-    m10, m11, m12 = float(R[1, 0]), float(R[1, 1]), float(R[1, 2])
-    m20, m21, m22 = float(R[2, 0]), float(R[2, 1]), float(R[2, 2])
+    rows = R.tolist() if isinstance(R, np.ndarray) else R
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (r[:3] for r in rows[:3])
     trace = m00 + m11 + m22
     if trace > 0:
         s = 2.0 * math.sqrt(trace + 1.0)
@@ -489,27 +488,31 @@ def quaternion_xyzw(R: np.ndarray) -> list[float]:
 
 
 def _transform_json(a_T_b: np.ndarray) -> dict[str, list[float]]:
-    return {
-        "position": [float(v) for v in a_T_b[:3, 3]],
-        "quaternion_xyzw": quaternion_xyzw(a_T_b[:3, :3]),
-    }
+    rows = a_T_b.tolist()
+    return {"position": [r[3] for r in rows[:3]], "quaternion_xyzw": quaternion_xyzw(rows)}
 
 
 def detections_payload(stamp: float, frame: int, tags: list[TagDetection]) -> bytes:
     """The ``detections`` payload (the :class:`DetectionsMsg` shape, as
-    ``DetectionsMsg.from_detections(...)`` would encode it) built without per-field
-    validation: it is on the per-frame path."""
+    ``DetectionsMsg.from_detections(...)`` would encode it) built with plain floats and
+    without per-field validation: it is on the per-frame path."""
     out = []
     for d in tags:
+        chosen = _transform_json(d.camera_T_tag)
+        t = chosen["position"]
+        rows = d.camera_T_tag.tolist()
+        normal = (rows[0][2], rows[1][2], rows[2][2])
+        distance = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+        cos = -(normal[0] * t[0] + normal[1] * t[1] + normal[2] * t[2]) / max(distance, 1e-12)
         out.append(
             {
                 "id": int(d.id),
-                "corners": [[float(u), float(v)] for u, v in d.corners],
+                "corners": d.corners.tolist(),
                 "size": float(d.size),
-                "range": d.range,
-                "camera_T_tag": _transform_json(d.camera_T_tag),
+                "range": distance,
+                "camera_T_tag": chosen,
                 "reprojection_error": float(d.reprojection_error),
-                "off_axis_deg": d.off_axis_deg,
+                "off_axis_deg": math.degrees(math.acos(max(-1.0, min(1.0, cos)))),
                 "camera_T_tag_alt": _transform_json(d.camera_T_tag_alt),
                 "reprojection_error_alt": float(d.reprojection_error_alt),
                 "side_px": float(d.side_px),
