@@ -30,6 +30,7 @@ from collections import Counter, deque
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
+from datetime import datetime
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -549,6 +550,23 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def recording_path(pattern: Path, now: datetime | None = None) -> Path:
+    """The file to record to: ``strftime`` codes in ``pattern`` are filled in
+    (``run-%Y%m%d-%H%M%S.mcap``), and an existing file is never overwritten (a
+    time suffix is added), so a restarted agent keeps its earlier recordings."""
+    now = now or datetime.now()
+    path = Path(now.strftime(str(pattern))) if "%" in str(pattern) else Path(pattern)
+    if not path.exists():
+        return path
+    stamp = now.strftime("%Y%m%dT%H%M%S")
+    candidate = path.with_name(f"{path.stem}-{stamp}{path.suffix}")
+    k = 1
+    while candidate.exists():
+        candidate = path.with_name(f"{path.stem}-{stamp}-{k}{path.suffix}")
+        k += 1
+    return candidate
+
+
 def persisted_map_path(settings: Settings) -> Path:
     return Path(settings.state_dir) / f"map-{settings.vehicle}.json"
 
@@ -627,7 +645,9 @@ def open_agent(
         if settings.record is not None:
             from tagdock.recording import RecordingWriter
 
-            recorder = stack.enter_context(RecordingWriter(settings.record))
+            path = recording_path(settings.record)
+            recorder = stack.enter_context(RecordingWriter(path))
+            log.info("recording to %s", path)
         if settings.wait_subscriber > 0 and not link.wait_for_subscribers(settings.wait_subscriber):
             log.warning("no subscriber after %.1f s; starting anyway", settings.wait_subscriber)
         grabber = stack.enter_context(

@@ -304,7 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--image-width", type=int, help="thumbnail width (px)")
     g.add_argument("--jpeg-quality", type=int, help="JPEG quality of thumbnails and recordings")
-    g.add_argument("--record", metavar="FILE.mcap", help="write an MCAP recording")
+    g.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="write an MCAP recording (strftime codes allowed: run-%%Y%%m%%d-%%H%%M%%S.mcap; an "
+        "existing file is kept and a time suffix added)",
+    )
     g.add_argument(
         "--record-image-rate",
         type=float,
