@@ -79,11 +79,24 @@ class AgentLink:
         except zenoh.ZError as exc:
             raise LinkError(f"cannot open zenoh session: {exc}") from None
         s = self._session
-        for name in ("detections", "pose", "status"):
+        # Poses go out at once (express, high priority); thumbnails yield to everything.
+        # Congestion drops rather than blocks: a slow topside never stalls the loop.
+        drop = zenoh.CongestionControl.DROP
+        options = {
+            "pose": {"express": True, "priority": zenoh.Priority.INTERACTIVE_HIGH},
+            "detections": {"priority": zenoh.Priority.DATA_HIGH},
+            "status": {"priority": zenoh.Priority.DATA},
+        }
+        for name, extra in options.items():
             self._publishers[name] = s.declare_publisher(
-                self.keys[name], encoding="application/json"
+                self.keys[name], encoding="application/json", congestion_control=drop, **extra
             )
-        self._publishers["image"] = s.declare_publisher(self.keys["image"], encoding="image/jpeg")
+        self._publishers["image"] = s.declare_publisher(
+            self.keys["image"],
+            encoding="image/jpeg",
+            congestion_control=drop,
+            priority=zenoh.Priority.DATA_LOW,
+        )
         self._subscriber = s.declare_subscriber(self.keys["map"], self._on_map)
         self._token = s.liveliness().declare_token(self.keys["alive"])
         return self
