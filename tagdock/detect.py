@@ -88,9 +88,10 @@ class DetectorConfig:
     (the quad corners as found, moved out by :data:`QUAD_SHRINK_PX`).
     ``decimate`` shrinks the image by that factor for the quad search only
     (decoding and refinement use the full image); 0, the default, picks
-    ``max(1, min(width / 640, height / 360))``: the quad search always sees
-    about 640 x 360 pixels of the same field of view, so the smallest tag found
-    is the same angular size at any resolution (about 20 px at 1280 x 720).
+    ``max(1, min(2, width / 640, height / 360))``: 2 at 1280 x 720 and above
+    (tags down to about 18 px are found), none at 640 x 480. More decimation
+    is faster but loses small tags (3 at 1920 x 1080 finds tags from about
+    30 px, where cv2.aruco's defaults find 15 px).
     ``threshold_windows`` are the smallest and largest adaptive-threshold
     windows (odd, pixels of the decimated image; cv2.aruco thresholds and
     searches once per window, each one more costing about as much again);
@@ -111,6 +112,7 @@ class DetectorConfig:
     refine: str = "edge"
     decimate: float = 0.0
     threshold_windows: tuple[int, int] | None = None
+    threshold_constant: float = 7.0
     presmooth: float = 0.8
     decode_rejected: bool = True
     edge_profiles: int = 16
@@ -154,7 +156,7 @@ class DetectorConfig:
         """The decimation used for a ``width`` x ``height`` image."""
         if self.decimate:
             return float(self.decimate)
-        return max(1.0, min(width / 640.0, height / 360.0))
+        return max(1.0, min(2.0, width / 640.0, height / 360.0))
 
 
 @dataclass(frozen=True)
@@ -272,6 +274,7 @@ class Detector:
             params.adaptiveThreshWinSizeMin = low
             params.adaptiveThreshWinSizeMax = high
             params.adaptiveThreshWinSizeStep = max(high - low, 1)
+            params.adaptiveThreshConstant = c.threshold_constant
             # smallest quad searched: a little under min_side_px (at most 10 px) at
             # full resolution, so that larger min_side_px values are counted by the gate
             min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
