@@ -99,8 +99,11 @@ class DetectorConfig:
     the quad search image is also smoothed with a Gaussian of sigma
     ``presmooth * (2 - decimate)``: a 2x decimation averages pixel noise
     away, and without it noise breaks the thin black borders of small, hazy
-    tags. With these defaults recall is at or above cv2.aruco's three default
-    windows on the simulated tanks and the real photos.
+    tags. ``threshold_constant`` is cv2.aruco's adaptiveThreshConstant (grey
+    levels below the local mean that count as dark; higher is faster but
+    loses faint tags in haze). With these defaults recall is at or above
+    cv2.aruco's three default windows on the simulated tanks and the real
+    photos.
     ``decode_rejected`` decodes the quads cv2.aruco could not read in the
     small image again at full resolution (keeps small tags when decimating).
     """
@@ -132,6 +135,12 @@ class DetectorConfig:
         ):
             raise DetectionError(
                 f"threshold_windows must be two odd integers >= 3, smallest first, got {windows!r}"
+            )
+        if not (
+            isinstance(self.threshold_constant, int | float) and 0 < self.threshold_constant < 100
+        ):
+            raise DetectionError(
+                f"threshold_constant must be in (0, 100), got {self.threshold_constant!r}"
             )
         if not (isinstance(self.presmooth, int | float) and 0 <= self.presmooth <= 5):
             raise DetectionError(f"presmooth must be in [0, 5], got {self.presmooth!r}")

@@ -589,6 +589,8 @@ def test_non_images_raise_detection_error(bad):
         {"threshold_windows": 5},
         {"max_range": -1.0},
         {"edge_iterations": 0},
+        {"threshold_constant": float("nan")},
+        {"presmooth": -1.0},
     ],
 )
 def test_bad_config_raises(kwargs):
