@@ -175,7 +175,9 @@ class OpenCVCamera(Camera):
         if not ok or image is None:
             if self.is_file:
                 raise EndOfSource(f"{self.target}: end of video")
-            raise SourceError(f"{self.target}: no frame within {self.read_timeout:g} s")
+            raise SourceError(
+                f"{self.target}: stream ended or no frame within {self.read_timeout:g} s"
+            )
         if self.is_file:
             stamp = float(self._cap.get(cv2.CAP_PROP_POS_MSEC)) / 1000.0
             if self.realtime:

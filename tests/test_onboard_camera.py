@@ -194,3 +194,72 @@ def test_sim_camera_renders_the_scene_with_ground_truth():
     assert elapsed >= 0.09  # paced at 20 fps
     with pytest.raises(SourceError, match="nowhere"):
         make_camera("sim:nowhere").connect()
+
+
+class VideoServer:
+    """A real HTTP server handing out a video file: a stream URL that can die and return."""
+
+    def __init__(self, folder: Path, port: int = 0) -> None:
+        import functools
+        from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
+
+        class Quiet(SimpleHTTPRequestHandler):
+            def log_message(self, *args) -> None:
+                pass
+
+        handler = functools.partial(Quiet, directory=str(folder))
+        self.server = ThreadingHTTPServer(("127.0.0.1", port), handler)
+        self.port = self.server.server_address[1]
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    def close(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()
+        self.thread.join()
+
+
+@pytest.mark.timeout(60)
+def test_stream_url_that_dies_and_returns_is_reopened(tmp_path):
+    writer = cv2.VideoWriter(str(tmp_path / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 20.0,
+                             (160, 120))  # fmt: skip
+    for k in range(30):
+        writer.write(np.full((120, 160, 3), 8 * k, dtype=np.uint8))
+    writer.release()
+    server = VideoServer(tmp_path)
+    url = f"http://127.0.0.1:{server.port}/clip.avi"
+    camera = make_camera(url, open_timeout=1.0, read_timeout=1.0)
+    assert camera.live
+    got = []
+
+    def collect(n: int, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        while len(got) < n and time.monotonic() < end:
+            frame = grabber.get(timeout=0.1)
+            if frame is not None:
+                got.append(frame)
+
+    try:
+        with FrameGrabber(camera, backoff_min=0.1, backoff_max=0.2) as grabber:
+            collect(10, 10)
+            assert len(got) >= 10 and got[0].image.shape == (120, 160, 3)
+            server.close()  # the stream dies: at its end, reopening fails
+            end = time.monotonic() + 10
+            while grabber.state.state != "reopening" and time.monotonic() < end:
+                grabber.get(timeout=0.05)
+            assert grabber.state.state == "reopening"
+            time.sleep(0.5)
+            assert grabber.state.state == "reopening"
+            while grabber.get(timeout=0.05) is not None:
+                pass  # the newest frames of the dead stream, still queued
+            reopens = grabber.reopens
+            server = VideoServer(tmp_path, server.port)  # and returns
+            before = len(got)
+            collect(before + 10, 10)
+            assert len(got) >= before + 10
+            assert grabber.reopens >= reopens
+            assert int(got[before].image.mean()) <= 2  # a new connection: the clip's first frame
+    finally:
+        server.close()
+    stamps = [f.stamp for f in got]
+    assert stamps == sorted(stamps) and abs(stamps[-1] - time.time()) < 30  # wall-clock stamps
