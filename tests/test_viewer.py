@@ -167,3 +167,12 @@ def test_frustum_thumbnail_rays_and_remap_controls(viewer):
     assert not viewer.remap_button.disabled and "v7" in viewer.remap_md.content
     viewer.set_job(RemapJobInfo(job="job2", state="failed", progress=0.2, error="no camera"))
     assert "no camera" in viewer.remap_md.content
+
+
+def test_without_a_remap_callback_the_button_is_off():
+    v = Viewer(port=free_port(), on_remap=None)
+    try:
+        assert v.remap_button.disabled and "dashboard" in v.remap_button.hint
+        assert v.click_remap() is None
+    finally:
+        v.close()

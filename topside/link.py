@@ -14,6 +14,7 @@ import contextlib
 import json
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -177,7 +178,7 @@ class TopsideLink:
 
     # --- in ----------------------------------------------------------------
 
-    def _callback_for(self, kind: str):
+    def _callback_for(self, kind: str) -> Callable[[zenoh.Sample], None]:
         def callback(sample: zenoh.Sample) -> None:
             self._on_sample(kind, sample)
 

@@ -25,7 +25,7 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from tagdock.errors import TagdockError
+from tagdock.errors import MappingError, TagdockError
 from tagdock.messages import RemapJobInfo
 from topside.store import JobTable, Store
 
@@ -97,7 +97,7 @@ def _build(job: RemapInput, send_progress: Callable[[float], None]) -> tuple[byt
 
     started = time.perf_counter()
     if job.camera is None:
-        raise TagdockError(
+        raise MappingError(
             f"no camera model for vehicle {job.vehicle!r}: it has not reported one in its "
             "status and the topside has no --camera"
         )
@@ -112,7 +112,7 @@ def _build(job: RemapInput, send_progress: Callable[[float], None]) -> tuple[byt
         detections += len(tags)
         frames.append((msg.stamp, tags))
     if not frames:
-        raise TagdockError(f"no detections collected from vehicle {job.vehicle!r} yet")
+        raise MappingError(f"no detections collected from vehicle {job.vehicle!r} yet")
     send_progress(PROGRESS_LOADING)
 
     last = [PROGRESS_LOADING]

@@ -217,7 +217,8 @@ class Topside:
             self.viewer = Viewer(
                 host=self.settings.host,
                 port=self.settings.viewer_port,
-                on_remap=lambda: self.start_remap(publish=True),
+                # viser has no authentication: with a token, its Remap button is off
+                on_remap=None if self.settings.token else lambda: self.start_remap(publish=True),
             )
             current = self.store.current_map()
             if current is not None:
@@ -427,6 +428,12 @@ class Topside:
         if self.viewer is not None:
             self.viewer.set_job(info)
 
+    def history(self, vehicle: str) -> list[dict[str, Any]]:
+        """The recent per-frame entries of ``vehicle`` (oldest first)."""
+        with self._lock:
+            live = self.vehicles.get(vehicle)
+            return list(live.history) if live else []
+
     def status(self) -> StatusResponse:
         now = time.time()
         with self._lock:
@@ -623,10 +630,7 @@ def create_app(settings: TopsideSettings, topside: Topside | None = None) -> Fas
         topside: TopsideDep, vehicle: Annotated[str | None, Query()] = None
     ) -> list[dict[str, Any]]:
         """The recent per-frame history (detections and poses) behind the live plots."""
-        name = vehicle or topside.settings.vehicle
-        with topside._lock:
-            v = topside.vehicles.get(name)
-            return list(v.history) if v else []
+        return topside.history(vehicle or topside.settings.vehicle)
 
     # --- maps ---
 

@@ -189,6 +189,9 @@ class Viewer:
         self.show_rays.on_update(lambda _e: self._apply_rays_visibility())
         self.remap_button = gui.add_button("Remap", hint="Run the GTSAM mapper on collected data")
         self.remap_button.on_click(lambda _e: self.click_remap())
+        if on_remap is None:
+            self.remap_button.disabled = True
+            self.remap_button.hint = "Remapping is started from the dashboard here"
         self.remap_progress = gui.add_progress_bar(0.0, visible=False)
         self.remap_md = gui.add_markdown("")
 
