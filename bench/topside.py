@@ -34,9 +34,11 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from tagdock.detect import TagDetection, tag_pose_ippe  # noqa: E402
+from tagdock.evaluate import map_error  # noqa: E402
 from tagdock.messages import DetectionsMsg, LinkState, PoseMsg, StatusMsg, encode  # noqa: E402
 from tagdock.sim import get_scene  # noqa: E402
 from tagdock.sim.render import project_tag_corners, visible_tags  # noqa: E402
+from tagdock.tagmap import loads_map  # noqa: E402
 from topside.server import ServerThread, free_port  # noqa: E402
 from topside.settings import TopsideSettings  # noqa: E402
 
@@ -242,6 +244,10 @@ def main() -> None:
                 time.sleep(0.02)
             remap_s = time.perf_counter() - t_remap
             sse_thread.join(timeout=30)
+            accuracy = None
+            if info["state"] == "done":
+                built = loads_map(client.get(f"/api/maps/{info['map_version']}").content)
+                accuracy = map_error(built, get_scene("tank_corner").tag_map)
 
             browser = (
                 browser_pose_latency(server.url, vehicle, args.poses, 3_000_000)
@@ -258,6 +264,14 @@ def main() -> None:
             else f" ({info.get('error')})"
         )
     )
+    if accuracy is not None:
+        print(
+            f"remapped map vs the scene's true map ({len(accuracy.ids)} tags, "
+            f"{len(accuracy.missing)} missing): position error median "
+            f"{1000 * float(np.median(accuracy.position_errors)):.2f} mm, max "
+            f"{1000 * float(np.max(accuracy.position_errors)):.2f} mm; rotation error max "
+            f"{float(np.max(accuracy.rotation_errors_deg)):.3f} deg"
+        )
     print()
     print("| measurement | samples | p50 ms | p95 ms | max ms |")
     print("|---|---:|---:|---:|---:|")
