@@ -73,6 +73,10 @@ QUAD_SHRINK_PX = 0.45
 DECODE_SHARPENING = 0.25
 # the edge fit stops early once no corner moves more than this (pixels)
 CONVERGED_PX = 0.01
+# the quad pyramid stops above this width (pixels); on coarse levels quads
+# smaller than this side (pixels of that level) are left to the finer level
+COARSE_MIN_WIDTH = 120
+COARSE_MIN_SIDE_PX = 12.0
 # at most this many undecoded quads per frame are re-read at full resolution
 MAX_UNREAD_QUADS = 200
 
@@ -266,31 +270,36 @@ class Detector:
         self.spec = spec
         self.config = config or DetectorConfig()
         self._dictionary = cv2.aruco.getPredefinedDictionary(DICTIONARIES[spec.family])
-        self._aruco: cv2.aruco.ArucoDetector | None = None
-        self._aruco_shape: tuple[int, int] = (0, 0)
+        self._aruco: dict[tuple, cv2.aruco.ArucoDetector] = {}
         self._lens: LensTable | None = None
         self._K, self._dist = camera.K, camera.dist
         self._objects: dict[float, np.ndarray] = {}
 
-    def _aruco_for(self, shape: tuple[int, int], decimate: float) -> cv2.aruco.ArucoDetector:
-        """The cv2.aruco detector for a (decimated) image shape, rebuilt when it changes."""
-        if self._aruco is None or self._aruco_shape != shape:
+    def _aruco_for(
+        self, shape: tuple[int, int], decimate: float, level: int
+    ) -> cv2.aruco.ArucoDetector:
+        """The cv2.aruco detector for one pyramid level's image shape (cached)."""
+        key = (shape, level)
+        detector = self._aruco.get(key)
+        if detector is None:
             c = self.config
             params = cv2.aruco.DetectorParameters()
             params.markerBorderBits = self.spec.border_bits
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_NONE
-            low, high = c.windows(decimate)
+            low, high = c.windows(decimate) if level == 0 else (5, 5)
             params.adaptiveThreshWinSizeMin = low
             params.adaptiveThreshWinSizeMax = high
             params.adaptiveThreshWinSizeStep = max(high - low, 1)
             params.adaptiveThreshConstant = c.threshold_constant
-            # smallest quad searched: a little under min_side_px (at most 10 px) at
-            # full resolution, so that larger min_side_px values are counted by the gate
-            min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
+            if level == 0:
+                # smallest quad searched: a little under min_side_px (at most 10 px) at
+                # full resolution, so that larger min_side_px values reach the gate
+                min_perimeter = 4.0 * 0.8 * min(max(c.min_side_px, 4.0), 10.0) / decimate
+            else:
+                min_perimeter = 4.0 * COARSE_MIN_SIDE_PX  # smaller ones: the finer level
             params.minMarkerPerimeterRate = min(0.5, min_perimeter / max(shape))
-            self._aruco = cv2.aruco.ArucoDetector(self._dictionary, params)
-            self._aruco_shape = shape
-        return self._aruco
+            detector = self._aruco[key] = cv2.aruco.ArucoDetector(self._dictionary, params)
+        return detector
 
     def detect(self, image: np.ndarray) -> FrameDetections:
         """Detect tags in a grey or BGR uint8 image. Never raises for a frame
@@ -298,12 +307,11 @@ class Detector:
         non-image."""
         grey = to_grey(image)
         rejected: dict[str, int] = {}
-        ids, quads = self._find_quads(grey)
+        ids, quads, scales = self._find_quads(grey)
         if len(ids) == 0:
             return FrameDetections([], rejected)
         c = self.config
-        decimate = c.decimation(grey.shape[1], grey.shape[0])
-        quads = offset_quads(quads, QUAD_SHRINK_PX * decimate)
+        quads = offset_quads(quads, QUAD_SHRINK_PX * scales)
         unread = np.flatnonzero(ids < 0)
         second: np.ndarray = unread[:0]
         if len(unread):
@@ -318,7 +326,7 @@ class Detector:
                 quads[i] = np.roll(quads[i], r - 2, axis=0)
             second = unread[(found < 0) & plausible]
             keep = (ids >= 0) | np.isin(np.arange(len(ids)), second)
-            ids, quads = ids[keep], quads[keep]
+            ids, quads, scales = ids[keep], quads[keep], scales[keep]
             second = np.flatnonzero(ids < 0)
         if c.refine == "edge":
             quads, ok = refine_edges(
@@ -329,7 +337,7 @@ class Detector:
                 self._lens_table(),
                 profiles=c.edge_profiles,
                 iterations=c.edge_iterations,
-                initial_error_px=0.5 * decimate + 0.5,
+                initial_error_px=0.5 * scales + 0.5,
             )
         elif c.refine == "subpix":
             quads, ok = _refine_subpix(grey, quads)
@@ -345,6 +353,7 @@ class Detector:
                     self.spec.border_bits,
                     self._lens_table(),
                     iterations=2,
+                    initial_error_px=0.5 * scales[second] + 0.5,
                 )[0]
             found, rotation, _ = decode_quads(grey, probe, self._dictionary, self.spec.border_bits)
             ids[second] = found
@@ -377,10 +386,16 @@ class Detector:
     def _modules(self) -> int:
         return int(self._dictionary.markerSize) + 2 * self.spec.border_bits
 
-    def _find_quads(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Ids (K,) and full-resolution quads (K, 4, 2): decoded ones in CONTRACT
-        order, then (id -1) the plausible quads cv2.aruco could not read, in
-        image-clockwise order."""
+    def _find_quads(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Ids (K,), full-resolution quads (K, 4, 2) and the decimation each was
+        found at (K,): decoded ones in CONTRACT order, then (id -1) the quads
+        cv2.aruco could not read, in image-clockwise order.
+
+        The search runs on a pyramid: the image decimated by
+        ``config.decimate``, then halved while at least
+        :data:`COARSE_MIN_WIDTH` pixels wide. A small threshold window finds
+        small tags on the fine level and large ones on a coarse level, where
+        a large window would cost much more on the fine one."""
         c = self.config
         height, width = grey.shape
         decimate = c.decimation(width, height)
@@ -391,30 +406,41 @@ class Detector:
             small = grey
         if c.presmooth > 0 and decimate < 2.0:
             small = cv2.GaussianBlur(small, (0, 0), c.presmooth * (2.0 - decimate))
-        scale = np.array([width / small.shape[1], height / small.shape[0]])
-        corners_cv, ids_cv, rejected_cv = self._aruco_for(small.shape, decimate).detectMarkers(
-            small
-        )
-        if ids_cv is None or len(corners_cv) == 0:
-            quads = np.zeros((0, 4, 2))
-            ids = np.zeros(0, dtype=int)
-        else:
-            quads = np.array([q.reshape(4, 2) for q in corners_cv], dtype=np.float64)
-            quads = quads[:, [2, 3, 0, 1]]  # OpenCV's APRILTAG corner 0 is the reference BR
-            ids = ids_cv.reshape(-1).astype(int)
-        quads = (quads + 0.5) * scale - 0.5
-        if c.decode_rejected and len(rejected_cv) > 0:
-            more = np.array([q.reshape(4, 2) for q in rejected_cv], dtype=np.float64)
-            more = _clockwise((more + 0.5) * scale - 0.5)
+        found: list[tuple[np.ndarray, np.ndarray, float]] = []  # (ids, quads, decimation)
+        unread: list[tuple[np.ndarray, float]] = []
+        level = 0
+        while True:
+            scale = np.array([width / small.shape[1], height / small.shape[0]])
+            detector = self._aruco_for(small.shape, decimate, level)
+            corners_cv, ids_cv, rejected_cv = detector.detectMarkers(small)
+            if ids_cv is not None and len(corners_cv):
+                q = np.array([x.reshape(4, 2) for x in corners_cv], dtype=np.float64)
+                q = q[:, [2, 3, 0, 1]]  # OpenCV's APRILTAG corner 0 is the reference BR
+                found.append((ids_cv.reshape(-1).astype(int), (q + 0.5) * scale - 0.5, scale[0]))
+            if c.decode_rejected and len(rejected_cv):
+                q = np.array([x.reshape(4, 2) for x in rejected_cv], dtype=np.float64)
+                unread.append((_clockwise((q + 0.5) * scale - 0.5), scale[0]))
+            if small.shape[1] < 2 * COARSE_MIN_WIDTH:
+                break
+            small = cv2.resize(
+                small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
+            level += 1
+        ids, quads, scales = _merge_levels(found)
+        if unread:
+            more = np.concatenate([q for q, _ in unread])
+            more_scale = np.concatenate([np.full(len(q), f) for q, f in unread])
             side = np.linalg.norm(more - more[:, _PREV], axis=2).min(axis=1)
             keep = side >= 0.8 * c.min_side_px
             if len(quads):
                 dist = np.linalg.norm(more.mean(axis=1)[:, None] - quads.mean(axis=1)[None], axis=2)
                 keep &= dist.min(axis=1) > 0.25 * side
-            more = more[keep][:MAX_UNREAD_QUADS]
+            more, more_scale = _dedupe(more[keep], more_scale[keep])
+            more, more_scale = more[:MAX_UNREAD_QUADS], more_scale[:MAX_UNREAD_QUADS]
             ids = np.concatenate([ids, np.full(len(more), -1)])
             quads = np.concatenate([quads, more])
-        return ids, quads
+            scales = np.concatenate([scales, more_scale])
+        return ids, quads, scales
 
     def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
         size = self.spec.size_of(tag_id)
@@ -451,6 +477,42 @@ def _clockwise(quads: np.ndarray) -> np.ndarray:
     out = quads.copy()
     out[area < 0] = out[area < 0][:, ::-1]
     return out
+
+
+def _merge_levels(
+    found: list[tuple[np.ndarray, np.ndarray, float]],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decoded quads of all pyramid levels, finest first; a tag found on
+    several levels (same id, centres within a quarter side) is kept once, from
+    the finest level."""
+    if not found:
+        return np.zeros(0, dtype=int), np.zeros((0, 4, 2)), np.zeros(0)
+    ids = np.concatenate([i for i, _, _ in found])
+    quads = np.concatenate([q for _, q, _ in found])
+    scales = np.concatenate([np.full(len(i), f) for i, _, f in found])
+    if len(found) == 1:
+        return ids, quads, scales
+    keep = _first_of_duplicates(quads, ids)
+    return ids[keep], quads[keep], scales[keep]
+
+
+def _dedupe(quads: np.ndarray, scales: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undecoded quads with near-duplicates (other levels, other windows) dropped."""
+    if len(quads) < 2:
+        return quads, scales
+    keep = _first_of_duplicates(quads, np.zeros(len(quads), dtype=int))
+    return quads[keep], scales[keep]
+
+
+def _first_of_duplicates(quads: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """Mask keeping the first of quads with the same id whose centres lie within a
+    quarter of the shorter side."""
+    centres = quads.mean(axis=1)
+    side = np.linalg.norm(quads - quads[:, _PREV], axis=2).min(axis=1)
+    dist = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+    close = (dist < 0.25 * np.minimum(side[:, None], side[None])) & (ids[:, None] == ids[None])
+    earlier = np.tril(close, k=-1).any(axis=1)  # a duplicate of an earlier quad
+    return ~earlier
 
 
 def _refine_subpix(grey: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -620,7 +682,7 @@ def refine_edges(
     profiles: int = 16,
     samples: int = 12,
     iterations: int = 3,
-    initial_error_px: float = 1.0,
+    initial_error_px: float | np.ndarray = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel corners from a fit of the four outer edges of each tag.
 
@@ -654,6 +716,8 @@ def refine_edges(
     scale = 0.5 * (lens.camera.fx + lens.camera.fy) if lens is not None else 1.0
     ok = np.all(np.isfinite(quads), axis=(1, 2))
     corners = np.where(ok[:, None, None], quads, 0.0)
+    initial = np.broadcast_to(np.asarray(initial_error_px, dtype=np.float64), (k,))
+    initial_side = np.repeat(initial, 4)
     # each side's profile centres run along the current line: in pixels, or in
     # (scaled) normalized coordinates with distortion
     line_corners = (
@@ -673,7 +737,7 @@ def refine_edges(
         module = length / modules
         half = np.clip(0.6 * module, 1.0, 8.0)
         if iteration == 0:
-            half = np.clip(np.maximum(half, initial_error_px + 0.5), 1.0, np.maximum(module, 1.0))
+            half = np.clip(np.maximum(half, initial_side + 0.5), 1.0, np.maximum(module, 1.0))
         margin = np.minimum(np.maximum(half + 1.5, 0.08 * length), 0.35 * length) / length
         t = margin[:, None] + (1.0 - 2.0 * margin[:, None]) * along  # (S, P)
         start = line_corners.reshape(n_sides, 2)
@@ -724,7 +788,7 @@ def refine_edges(
         new_line = np.where(finite[:, None, None], new_line, line_corners)
         new_corners = lens.distort(new_line / scale) if lens is not None else new_line
         moved = np.abs(new_corners - quads).max(axis=(1, 2))
-        limit = np.maximum(2.0 * initial_error_px + 1.0, 0.2 * length.reshape(k, 4).mean(axis=1))
+        limit = np.maximum(2.0 * initial + 1.0, 0.2 * length.reshape(k, 4).mean(axis=1))
         ok &= enough & finite & (moved < limit)
         change = np.abs(new_corners - corners)[ok].max(initial=0.0)
         corners = np.where(ok[:, None, None], new_corners, corners)
@@ -770,9 +834,13 @@ def _intersect(lines: np.ndarray) -> np.ndarray:
     return np.stack([(c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det], axis=2)
 
 
-def offset_quads(quads: np.ndarray, distance: float) -> np.ndarray:
+def offset_quads(quads: np.ndarray, distance: float | np.ndarray) -> np.ndarray:
     """Image-clockwise quads (K, 4, 2) with every side moved ``distance``
-    pixels outward (negative: inward), corners re-intersected."""
+    pixels (a number, or one per quad) outward (negative: inward), corners
+    re-intersected."""
+    distance = np.asarray(distance, dtype=np.float64)
+    if distance.ndim == 1:
+        distance = distance[:, None]
     side = quads[:, _NEXT] - quads
     length = np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-12)
     n = np.stack([side[..., 1], -side[..., 0]], axis=2) / length[..., None]
