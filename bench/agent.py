@@ -7,6 +7,7 @@ as it can, pinned to one CPU with ``cv2.setNumThreads(1)``. Two sources:
 
 - ``files``: the dataset folder itself; the ``read`` stage decodes each PNG (in the
   grabber thread, on the same core), as ``--source DATASET`` does;
+- ``jpeg``: the same dataset re-encoded as JPEG (quality 95), as recordings store it;
 - ``memory``: the same frames already decoded, cycled, as a camera that delivers
   raw frames would hand them over (a V4L2 camera; the H.264 decode of a BlueOS
   stream would sit in between).
@@ -15,7 +16,8 @@ Each run is a separate child process, so its peak RSS is the agent's alone (the
 ``memory`` run also holds its preloaded frames, printed beside it). The machine is
 shared: the load average is printed; a Raspberry Pi 4 core is about 4x slower.
 
-    python bench/agent.py                          # 240 frames, both sources
+    python bench/agent.py                          # 240 frames, files and memory
+    python bench/agent.py --sources files,jpeg,memory
     python bench/agent.py --frames 120 --dataset /tmp/hd --sources files
 """
 
@@ -133,6 +135,17 @@ def _peak_rss_mb() -> float:
     return float("nan")
 
 
+def to_jpeg(src: Path, out: Path) -> None:
+    from tagdock.dataset import DatasetWriter, open_dataset
+
+    dataset = open_dataset(src)
+    writer = DatasetWriter(out, dataset.camera, dataset.spec, jpeg_quality=95)
+    truth = dataset.groundtruth_by_stamp()
+    for frame in dataset.iter_frames():
+        writer.add(frame.stamp, frame.image, truth.get(frame.stamp))
+    writer.close(dataset.map_gt)
+
+
 def write_dataset(path: Path, frames: int, seed: int) -> None:
     from tagdock.sim import write_dataset as write
 
@@ -161,18 +174,25 @@ def main() -> None:
         write_dataset(args.dataset, args.frames, args.seed)
     import socket
 
+    sources = args.sources.split(",")
+    jpeg_dir = None
+    if "jpeg" in sources:
+        jpeg_dir = tempfile.TemporaryDirectory(prefix="tagdock-bench-jpeg-")
+        print("re-encoding the dataset as JPEG ...", file=sys.stderr)
+        to_jpeg(args.dataset, Path(jpeg_dir.name) / "hd")
     rows = []
-    for run in args.sources.split(","):
+    for run in sources:
         with socket.socket() as s:
             s.bind(("127.0.0.1", 0))
             port = s.getsockname()[1]
+        dataset = Path(jpeg_dir.name) / "hd" if run == "jpeg" else args.dataset
         cmd = [
             sys.executable,
             __file__,
             "--run",
             run,
             "--dataset",
-            str(args.dataset),
+            str(dataset),
             "--cpu",
             str(args.cpu),
             "--port",
@@ -207,8 +227,9 @@ def main() -> None:
         "uncontended core would do); stage times are wall clock and grow with the "
         "machine's load. Targets: >= 60 fps, <= 200 MB."
     )
-    if tmp is not None:
-        tmp.cleanup()
+    for folder in (tmp, jpeg_dir):
+        if folder is not None:
+            folder.cleanup()
 
 
 if __name__ == "__main__":
