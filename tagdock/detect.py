@@ -105,9 +105,9 @@ class DetectorConfig:
     away, and without it noise breaks the thin black borders of small, hazy
     tags. ``threshold_constant`` is cv2.aruco's adaptiveThreshConstant (grey
     levels below the local mean that count as dark; higher is faster but
-    loses faint tags in haze). With these defaults recall is at or above
-    cv2.aruco's three default windows on the simulated tanks and the real
-    photos.
+    loses faint tags in haze); None picks it by :meth:`constant`. With these
+    defaults recall is at or above cv2.aruco's three default windows on the
+    simulated tanks and the real photos.
     ``decode_rejected`` decodes the quads cv2.aruco could not read in the
     small image again at full resolution (keeps small tags when decimating).
     """
@@ -119,7 +119,7 @@ class DetectorConfig:
     refine: str = "edge"
     decimate: float = 0.0
     threshold_windows: tuple[int, int] | None = None
-    threshold_constant: float = 7.0
+    threshold_constant: float | None = None
     presmooth: float = 0.8
     decode_rejected: bool = True
     edge_profiles: int = 16
@@ -140,12 +140,9 @@ class DetectorConfig:
             raise DetectionError(
                 f"threshold_windows must be two odd integers >= 3, smallest first, got {windows!r}"
             )
-        if not (
-            isinstance(self.threshold_constant, int | float) and 0 < self.threshold_constant < 100
-        ):
-            raise DetectionError(
-                f"threshold_constant must be in (0, 100), got {self.threshold_constant!r}"
-            )
+        constant = self.threshold_constant
+        if constant is not None and not (isinstance(constant, int | float) and 0 < constant < 100):
+            raise DetectionError(f"threshold_constant must be in (0, 100), got {constant!r}")
         if not (isinstance(self.presmooth, int | float) and 0 <= self.presmooth <= 5):
             raise DetectionError(f"presmooth must be in [0, 5], got {self.presmooth!r}")
         if self.edge_profiles < 4 or self.edge_iterations < 1:
@@ -164,6 +161,14 @@ class DetectorConfig:
         if decimate >= 2.0:
             return (5, 5)
         return (5, max(5, 2 * round(5.0 / decimate) - 1))
+
+    def constant(self, decimate: float) -> float:
+        """cv2.aruco's adaptiveThreshConstant used at a decimation: by default 7
+        (cv2.aruco's), 9 from 2x on, where area averaging has halved the noise
+        (fewer noise quads, same recall on the simulated tanks)."""
+        if self.threshold_constant is not None:
+            return float(self.threshold_constant)
+        return 9.0 if decimate >= 2.0 else 7.0
 
     def decimation(self, width: int, height: int) -> float:
         """The decimation used for a ``width`` x ``height`` image."""
@@ -290,7 +295,7 @@ class Detector:
             params.adaptiveThreshWinSizeMin = low
             params.adaptiveThreshWinSizeMax = high
             params.adaptiveThreshWinSizeStep = max(high - low, 1)
-            params.adaptiveThreshConstant = c.threshold_constant
+            params.adaptiveThreshConstant = c.constant(decimate)
             if level == 0:
                 # smallest quad searched: a little under min_side_px (at most 10 px) at
                 # full resolution, so that larger min_side_px values reach the gate
