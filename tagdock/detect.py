@@ -8,8 +8,9 @@ images, so OpenCV's corner 0 is the reference bottom-right corner: we roll by
 two (pinned by tests on the AprilTag 3 library's corners in real photos).
 
 Pipeline (:class:`Detector`): ``cv2.aruco`` finds quads and ids on a
-decimated image, without corner refinement; quads it could not read there are
-decoded again at full resolution (:func:`decode_quads`); every quad's corners
+pyramid of decimated images (one small threshold window per level), without
+corner refinement; quads it could not read there are decoded again at full
+resolution (:func:`decode_quads`); every quad's corners
 are then refined at full resolution by fitting its four outer edges
 (:func:`refine_edges`): median errors of a few hundredths of a pixel on exact
 synthetic tags, about 0.09 px on the simulated tank, where cv2.aruco's own
@@ -259,13 +260,15 @@ def _transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 
 class Detector:
-    """AprilTag detector for one camera and tag spec. Not thread-safe; cheap to build.
+    """AprilTag detector for one camera and tag spec. Not thread-safe; cheap to
+    build (a distorted camera's undistortion table, ~20 ms, is made on the
+    first frame).
 
-    Pipeline: quads and ids from ``cv2.aruco`` on an image decimated by
-    ``config.decimate`` (no corner refinement there), the quads cv2.aruco could
-    not decode re-read at full resolution, then the corners refined at full
-    resolution (:func:`refine_edges` by default), then per-tag IPPE poses and
-    the gates.
+    Pipeline: quads and ids from ``cv2.aruco`` on a pyramid that starts at
+    the image decimated by ``config.decimate`` (no corner refinement there),
+    the quads cv2.aruco could not decode re-read at full resolution, then the
+    corners refined at full resolution (:func:`refine_edges` by default),
+    then per-tag IPPE poses and the gates.
     """
 
     def __init__(
