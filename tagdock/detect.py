@@ -111,6 +111,7 @@ class DetectorConfig:
     simulated tanks and the real photos.
     ``decode_rejected`` decodes the quads cv2.aruco could not read in the
     small image again at full resolution (keeps small tags when decimating).
+    ``pyramid`` also searches 2x, 4x, ... coarser images for large tags.
     """
 
     max_range: float = 20.0
@@ -123,6 +124,7 @@ class DetectorConfig:
     threshold_constant: float | None = None
     presmooth: float = 0.8
     decode_rejected: bool = True
+    pyramid: bool = True
     edge_profiles: int = 16
     edge_iterations: int = 2
 
@@ -428,7 +430,7 @@ class Detector:
             if c.decode_rejected and len(rejected_cv):
                 q = np.array([x.reshape(4, 2) for x in rejected_cv], dtype=np.float64)
                 unread.append((_clockwise((q + 0.5) * scale - 0.5), scale[0]))
-            if small.shape[1] < 2 * COARSE_MIN_WIDTH:
+            if not c.pyramid or small.shape[1] < 2 * COARSE_MIN_WIDTH:
                 break
             small = cv2.resize(
                 small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA

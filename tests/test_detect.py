@@ -305,6 +305,24 @@ def test_small_far_tags_decimated_and_full_resolution(shared_data):
         assert np.median(corner_errors(frame, truth)) < 0.12
 
 
+def test_large_close_tags_are_found_on_the_coarse_pyramid_levels(shared_data):
+    """A 0.15 m tag 0.33 m away (about 400 px, modules of 50 px), faint and
+    noisy: a 5 px threshold window at 2x decimation sees only broken edges,
+    the coarser pyramid levels find it."""
+    tags, truth = [], {}
+    for tag_id, (x, d) in {3: (-0.06, 0.33), 4: (0.21, 0.6)}.items():
+        pose = facing_pose(np.array([x, 0.0, d]), 20.0, 45.0, 10.0 * tag_id)
+        tags.append((with_margin(reference_png(shared_data, tag_id), 2), pose, 0.15, 8, 90, 150))
+        truth[tag_id] = true_corners(CAMERA, pose, 0.15)
+    grey = scene(tags, blur=1.2, noise=4.0)
+    frame = Detector(CAMERA, TagSpec()).detect(grey)
+    assert sorted(d.id for d in frame.tags) == [3, 4]
+    assert max(d.side_px for d in frame.tags) > 350
+    assert np.median(corner_errors(frame, truth)) < 0.1
+    flat = Detector(CAMERA, TagSpec(), DetectorConfig(pyramid=False)).detect(grey)
+    assert len(flat.tags) < 2
+
+
 def test_lens_distortion_edges_fit_in_undistorted_coordinates(shared_data):
     """Barrel distortion bends the edges; the fit in normalized coordinates
     keeps the corners sub-pixel where a pixel-space fit would not."""
