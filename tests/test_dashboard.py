@@ -5,7 +5,6 @@ remap from its button to completion, and uploads a good and a bad map."""
 from __future__ import annotations
 
 import json
-import shutil
 import threading
 import time
 from pathlib import Path
@@ -163,9 +162,7 @@ def test_dashboard_live_status_remap_and_uploads(browser, tmp_path, sim_dataset)
                 time.sleep(1.0)  # let the 3-D view draw
                 shot = tmp_path / "dashboard.png"
                 page.screenshot(path=str(shot))
-                out = Path(__file__).resolve().parents[1] / "bench" / "out"
-                if out.is_dir():
-                    shutil.copy(shot, out / "dashboard.png")
+                assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
                 assert stream.frame > 20
         finally:
             page.close()

@@ -481,7 +481,7 @@ def wait_job(c: httpx.Client, job: str, timeout: float = 240.0) -> dict:
 def test_remap_without_data_fails_and_says_why(server):
     _, c = server
     r = c.post("/api/remap")
-    assert r.status_code == 202
+    assert r.status_code == 200
     info = wait_job(c, r.json()["job"])
     assert info["state"] == "failed" and "camera model" in info["error"]
     assert (

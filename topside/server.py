@@ -694,7 +694,7 @@ def create_app(settings: TopsideSettings, topside: Topside | None = None) -> Fas
 
     # --- remapping ---
 
-    @app.post("/api/remap", response_model=JobResponse, status_code=202, tags=["remap"])
+    @app.post("/api/remap", response_model=JobResponse, tags=["remap"])
     def start_remap(
         topside: TopsideDep, _: Authorized, body: RemapRequest | None = None
     ) -> JobResponse:
