@@ -190,8 +190,9 @@ def test_every_frame_gets_an_accurate_pose(dataset, listener, tmp_path):
         errors.append(np.linalg.norm(T[:3, 3] - gt[:3, 3]))
         angles.append(np.degrees(rotation_angle(invert(gt)[:3, :3] @ T[:3, :3])))
     # the true map, so no alignment: millimetre-level poses in a 640x480 simulated tank
-    assert np.median(errors) < 0.01 and max(errors) < 0.03, errors
-    assert np.median(angles) < 0.5 and max(angles) < 1.5, angles
+    # (measured: at most 0.7 mm and 0.02 degrees)
+    assert np.median(errors) < 0.002 and max(errors) < 0.005, errors
+    assert np.median(angles) < 0.1 and max(angles) < 0.3, angles
     assert listener.wait(
         lambda: any(s.counters.get("frames") == len(poses) for s in listener.status)
     )
