@@ -516,9 +516,10 @@ def test_sim_source_is_recorded_with_its_ground_truth(listener, tmp_path):
     assert len(rec.groundtruth) == 4 and rec.map_gt.ids == scene.tag_map.ids
     truth = dict(rec.groundtruth)
     fixes = [PoseMsg.model_validate(p) for p in rec.extra["poses"] if p["status"] == "fix"]
-    assert len(fixes) >= 3
+    assert len(fixes) == 4
     for pose in fixes:
-        assert np.linalg.norm(pose.map_T_camera()[:3, 3] - truth[pose.stamp][:3, 3]) < 0.03
+        # measured: 1-3 mm at 640x360
+        assert np.linalg.norm(pose.map_T_camera()[:3, 3] - truth[pose.stamp][:3, 3]) < 0.01
 
 
 def test_the_example_config_is_valid(capsys):
