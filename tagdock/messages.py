@@ -191,6 +191,9 @@ class StatusMsg(Message):
     method: str | None = None
     uptime_s: float | None = None
     camera_model: dict[str, Any] | None = None  # the camera.json object, for remapping
+    rss_peak_mb: float | None = None
+    source: str | None = None  # the agent's --source
+    last_error: str | None = None  # the latest problem (camera, map, frame), for the operator
 
 
 # --- REST-only shapes -------------------------------------------------------
