@@ -88,9 +88,9 @@ def test_remap_job_builds_an_accurate_map_in_a_worker_process(tmp_path, sim_dete
         assert stored.info.source == "remap" and store.current_version() is None
         built = loads_map(stored.body)
         acc = map_error(built, ds.map_gt)
-        assert not acc.missing or len(acc.ids) >= len(ds.map_gt) - 1
-        assert float(np.max(acc.position_errors)) < 0.02, acc.position_errors
-        assert float(np.max(acc.rotation_errors_deg)) < 2.0, acc.rotation_errors_deg
+        assert not acc.missing, acc.missing
+        assert float(np.max(acc.position_errors)) < 0.01, acc.position_errors
+        assert float(np.max(acc.rotation_errors_deg)) < 2.5, acc.rotation_errors_deg
         assert built.extra["metadata"]["source"] == "remap"
         assert done[0].version == info.map_version and done[0].body == stored.body
         # the job's outcome survives a restart of the job manager

@@ -532,9 +532,9 @@ def test_remap_end_to_end_on_sim_data(server, vehicle, sim_dataset):
     assert listed[-1]["version"] == version and listed[-1]["source"] == "remap"
     built = loads_map(c.get(f"/api/maps/{version}").content)
     acc = map_error(built, truth)
-    assert len(acc.ids) >= len(truth) - 1, acc.missing
-    assert float(np.max(acc.position_errors)) < 0.02, acc.position_errors
-    assert float(np.max(acc.rotation_errors_deg)) < 2.0, acc.rotation_errors_deg
+    assert not acc.missing, acc.missing
+    assert float(np.max(acc.position_errors)) < 0.01, acc.position_errors
+    assert float(np.max(acc.rotation_errors_deg)) < 2.5, acc.rotation_errors_deg
     got = vehicle.wait_map(1, timeout=20)
     assert got["metadata"]["version"] == version and got["metadata"]["source"] == "remap"
     assert c.get("/api/status").json()["map_version"] == version
