@@ -20,8 +20,9 @@ Recall: visible tags (all four corners inside the image, side >= 10 px)
 reported with the right id and every corner within 3 px of the truth.
 Corner error: distances to the projected true corners over those tags.
 Times: wall clock per frame (best of ``--repeat`` runs of the frame), median
-and 90th percentile over frames. The machine is shared: the load average is
-printed, and the ratios between detectors are steadier than the absolute ms.
+and 90th percentile over frames, and the median CPU time of this process
+(``time.process_time``). The machine may be shared: the load average is
+printed; CPU time and the ratios between detectors are steadier than wall ms.
 
     python bench/detect.py                       # tank_corner, 3 resolutions
     python bench/detect.py --frames 40 --scene dock --sizes 1280x720
@@ -115,14 +116,17 @@ def evaluate(detect: Detect, frames: list[Frame], repeat: int) -> dict[str, floa
     times, errors = [], []
     seen = found = false_positives = 0
     detect(frames[0].grey)  # warm-up (lazy tables, caches)
+    cpu_times = []
     for frame in frames:
-        best = float("inf")
+        best = best_cpu = float("inf")
         result: dict[int, np.ndarray] = {}
         for _ in range(repeat):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             result = detect(frame.grey)
             best = min(best, time.perf_counter() - start)
+            best_cpu = min(best_cpu, time.process_time() - start_cpu)
         times.append(best)
+        cpu_times.append(best_cpu)
         seen += len(frame.truth)
         for tag_id, corners in result.items():
             truth = frame.truth.get(tag_id)
@@ -138,6 +142,7 @@ def evaluate(detect: Detect, frames: list[Frame], repeat: int) -> dict[str, floa
     return {
         "median_ms": 1e3 * float(np.median(times)),
         "p90_ms": 1e3 * float(np.percentile(times, 90)),
+        "cpu_ms": 1e3 * float(np.median(cpu_times)),
         "recall": found / max(seen, 1),
         "corner_median": float(np.median(err)),
         "corner_p90": float(np.percentile(err, 90)),
@@ -195,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cpus"
     )
     header = (
-        f"{'size':>9}  {'detector':<16} {'median ms':>9} {'p90 ms':>7} {'recall':>6} "
+        f"{'size':>9}  {'detector':<16} {'median ms':>9} {'p90 ms':>7} {'cpu ms':>6} {'recall':>6} "
         f"{'corner med px':>13} {'p90 px':>6} {'wrong':>5} {'tags/frame':>10}"
     )
     print(header)
@@ -222,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
             r = evaluate(detect, frames, args.repeat)
             print(
                 f"{width:>4}x{height:<4}  {name:<16} {r['median_ms']:9.1f} {r['p90_ms']:7.1f} "
+                f"{r['cpu_ms']:6.1f} "
                 f"{r['recall']:6.3f} {r['corner_median']:13.3f} {r['corner_p90']:6.3f} "
                 f"{r['wrong']:5d} {r['tags']:10.1f}",
                 flush=True,
