@@ -167,12 +167,14 @@ def scaling_rows(sizes: list[int], noise_px: float) -> list[str]:
             result = build_map(data, scene.camera, MappingConfig(factors=factors))
             r = result.report
             t = r["timings"]
+            acc = map_error(result.tag_map, scene.tag_map)
             out.append(
                 _row(
                     f"{n} / {factors}",
                     [
                         str(r["keyframes"]),
                         str(r["measurements"]),
+                        f"{1000 * acc.position_mean:.2f}",
                         f"{t['ingest_s']:.2f}",
                         f"{t['initialize_s']:.2f}",
                         f"{t['optimize_s'] + t['marginals_s']:.2f}",

@@ -376,8 +376,7 @@ MAP_DEFAULTS = {
     "robust_k": 3.0,
     "corner_sigma_px": 0.5,
     "reject_px": 3.0,
-    "keyframe_translation": 0.05,
-    "keyframe_rotation_deg": 5.0,
+    "keyframe_pixels": 20.0,
 }
 
 
@@ -445,18 +444,13 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
         "pixels RMS and solve again (default: %(default)s)",
     )
     p.add_argument(
-        "--keyframe-translation",
+        "--keyframe-pixels",
         type=float,
-        default=c.keyframe_translation,
-        metavar="M",
-        help="a new keyframe after the camera moved this far (default: %(default)s m)",
-    )
-    p.add_argument(
-        "--keyframe-rotation",
-        type=float,
-        default=c.keyframe_rotation_deg,
-        metavar="DEG",
-        help="a new keyframe after the camera turned this much (default: %(default)s°)",
+        default=c.keyframe_pixels,
+        metavar="PX",
+        help="a new keyframe once the tags in view moved this many pixels in the image "
+        "since the last one (mean corner displacement); 0 keeps every frame with two tags "
+        "(default: %(default)s)",
     )
     p.add_argument(
         "--no-covariance", action="store_true", help="skip the marginals (no covariances)"
@@ -486,8 +480,7 @@ def _run_map(args: argparse.Namespace) -> int:
         robust_k=args.robust_k,
         corner_sigma_px=args.corner_sigma,
         reject_px=args.reject,
-        keyframe_translation=args.keyframe_translation,
-        keyframe_rotation_deg=args.keyframe_rotation,
+        keyframe_pixels=args.keyframe_pixels,
         family=dataset.spec.family,
         covariances=not args.no_covariance,
     )

@@ -54,7 +54,7 @@ from gtsam.symbol_shorthand import C, L, P, X
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
 from tagdock.errors import MappingError
-from tagdock.geometry import invert, rotation_error, transform_to_rvec_tvec
+from tagdock.geometry import invert, transform_to_rvec_tvec
 from tagdock.geometry import rvec_tvec_to_transform as _rvec_tvec_to_transform
 from tagdock.tagmap import DEFAULT_FAMILY, Tag, TagMap, tag_object_points
 
@@ -75,9 +75,15 @@ RANGE_MODE_TRANSLATION_SIGMA = 1e3
 # reprojecting worse than the inlier bound does not refine a camera, and costs at
 # most the cap when the IPPE twins of a camera compete.
 MAX_VOTING_VIEWS = 40
+# A frame showing a tag with fewer keyframe views than this is a keyframe.
+KEYFRAME_NEW_TAG_VIEWS = 3
 # iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
 # incremental map within half a millimetre of the batch one.
 ISAM2_RELINEARIZE_THRESHOLD = 0.002
+# ... checked every this many updates (GTSAM's default); current_map() relinearizes
+# before it reads the estimate, so the map it returns is converged.
+ISAM2_RELINEARIZE_SKIP = 10
+ISAM2_SETTLE_UPDATES = 2
 # Marginal covariances are scaled by the a-posteriori variance factor when the
 # graph has at least this many degrees of freedom.
 MIN_VARIANCE_DOF = 20
@@ -94,8 +100,9 @@ class MappingConfig:
     ``corner_sigma_px`` is the corner noise (1 sigma, pixels) that measurement
     covariances are propagated from; ``robust_k`` the kernel's threshold in
     whitened units. A frame becomes a keyframe when it sees two tags or more and
-    either a tag the last keyframe did not see, or the camera moved more than
-    ``keyframe_translation`` metres or ``keyframe_rotation_deg`` degrees since it.
+    either a tag with fewer than three keyframe views so far, or the tags it shares
+    with the last keyframe moved more than ``keyframe_pixels`` in the image (mean
+    corner displacement; 20 px is 5 cm at 2 m, or 1.5 degrees, with f = 760 px).
     A single-tag pose whose reprojection-error ratio (chosen / twin) exceeds
     ``max_ambiguity`` is ambiguous. The tag covariances are the marginals scaled
     by the a-posteriori variance factor (the corner noise the residuals show over
@@ -110,8 +117,7 @@ class MappingConfig:
     robust: str = "huber"
     robust_k: float = 3.0
     corner_sigma_px: float = 0.5
-    keyframe_translation: float = 0.05
-    keyframe_rotation_deg: float = 5.0
+    keyframe_pixels: float = 20.0
     max_ambiguity: float = 0.6
     reject_px: float = 3.0
     max_iterations: int = 100
@@ -140,10 +146,10 @@ class MappingConfig:
         for name, value in positive.items():
             if not (math.isfinite(value) and value > 0):
                 raise MappingError(f"{name} must be a positive number, got {value!r}")
-        for name in ("keyframe_translation", "keyframe_rotation_deg"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise MappingError(f"{name} must be a non-negative number, got {value!r}")
+        if not (math.isfinite(self.keyframe_pixels) and self.keyframe_pixels >= 0):
+            raise MappingError(
+                f"keyframe_pixels must be a non-negative number, got {self.keyframe_pixels!r}"
+            )
         if self.max_iterations < 1:
             raise MappingError(f"max_iterations must be at least 1, got {self.max_iterations}")
 
@@ -173,6 +179,7 @@ class _Measurement:
     camera_T_tag: np.ndarray
     information: np.ndarray | None = None  # 6x6, of camera_T_tag
     linearize_at: np.ndarray | None = None  # where to propagate noise (default: measured)
+    ideal_corners: np.ndarray | None = None  # (4, 2) undistorted pixels, corner factors
 
 
 @dataclass
@@ -203,27 +210,35 @@ class _Stats:
 
 
 class _KeyframeSelector:
-    """Decides, frame by frame, which frames enter the graph."""
+    """Decides, frame by frame, which frames enter the graph: frames with enough
+    tags that show a tag still short of views, or a camera that moved."""
 
     def __init__(self, config: MappingConfig) -> None:
         self.config = config
         self.last: dict[int, TagDetection] | None = None
+        self.views: Counter[int] = Counter()
 
     def accept(self, tags: dict[int, TagDetection]) -> bool:
         if len(tags) < self.config.min_tags:
             return False
-        last = self.last
-        if last is None or any(i not in last for i in tags):
-            self.last = tags
-            return True
-        shared = min((i for i in tags if i in last), key=lambda i: tags[i].ambiguity)
-        last_T_now = last[shared].camera_T_tag @ invert(tags[shared].camera_T_tag)
-        moved = float(np.linalg.norm(last_T_now[:3, 3]))
-        turned = math.degrees(rotation_error(last_T_now, np.eye(4)))
-        if moved > self.config.keyframe_translation or turned > self.config.keyframe_rotation_deg:
-            self.last = tags
-            return True
+        if self.last is None or any(self.views[i] < KEYFRAME_NEW_TAG_VIEWS for i in tags):
+            return self._keep(tags)
+        shared = [i for i in tags if i in self.last]
+        if not shared:
+            return self._keep(tags)
+        # image motion of the shared tags' corners: robust where a single-tag pose
+        # (its rotation above all) is noisy
+        moved = np.mean(
+            [np.linalg.norm(tags[i].corners - self.last[i].corners, axis=1).mean() for i in shared]
+        )
+        if moved > self.config.keyframe_pixels:
+            return self._keep(tags)
         return False
+
+    def _keep(self, tags: dict[int, TagDetection]) -> bool:
+        self.last = tags
+        self.views.update(list(tags))
+        return True
 
 
 # --- measurement models -------------------------------------------------------
@@ -395,7 +410,21 @@ class _GraphBuilder:
         return graph
 
     def prepare(self, measurements: list[_Measurement]) -> None:
-        """Propagate corner noise to every measurement lacking its information."""
+        """Batch the per-measurement numbers: undistorted corners (corner factors)
+        or the information propagated from corner noise (pose and range)."""
+        if self.config.factors == "corners":
+            todo = [m for m in measurements if m.ideal_corners is None]
+            if todo:
+                normalized = self.camera.undistort_pixels(
+                    np.concatenate([m.detection.corners for m in todo])
+                )
+                ideal = normalized * [self.camera.fx, self.camera.fy] + [
+                    self.camera.cx,
+                    self.camera.cy,
+                ]
+                for n, m in enumerate(todo):
+                    m.ideal_corners = ideal[4 * n : 4 * n + 4]
+            return
         todo = [m for m in measurements if m.information is None]
         if not todo:
             return
@@ -409,9 +438,18 @@ class _GraphBuilder:
             m.information = info
 
     def measurement_factors(self, m: _Measurement) -> list[gtsam.NonlinearFactor]:
-        d = m.detection
-        if m.information is None:
-            self.prepare([m])
+        self.prepare([m])
+        if self.config.factors == "corners":
+            x, ideal, noise, cal = (
+                X(m.keyframe),
+                m.ideal_corners,
+                self.pixel_noise,
+                self.calibration,
+            )
+            return [
+                gtsam.GenericProjectionFactorCal3_S2(ideal[k], noise, x, P(4 * m.tag + k), cal)
+                for k in range(4)
+            ]
         info = m.information
         if self.config.factors == "pose":
             noise = _robust(self.config, gtsam.noiseModel.Gaussian.Information(info))
@@ -419,15 +457,6 @@ class _GraphBuilder:
                 gtsam.BetweenFactorPose3(
                     X(m.keyframe), L(m.tag), gtsam.Pose3(m.camera_T_tag), noise
                 )
-            ]
-        if self.config.factors == "corners":
-            normalized = self.camera.undistort_pixels(d.corners)
-            ideal = normalized * [self.camera.fx, self.camera.fy] + [self.camera.cx, self.camera.cy]
-            return [
-                gtsam.GenericProjectionFactorCal3_S2(
-                    ideal[k], self.pixel_noise, X(m.keyframe), P(4 * m.tag + k), self.calibration
-                )
-                for k in range(4)
             ]
         # range: distance camera-tag centre, sigma from the propagated covariance
         cov = np.linalg.inv(info)
@@ -481,20 +510,24 @@ def _localize_camera(
     known = [d for i, d in kf.tags.items() if i in placed]
     if not known:
         return None
-    candidates = []
-    for d in known:
-        for T in (d.camera_T_tag, d.camera_T_tag_alt):
-            candidates.append(placed[d.id] @ invert(T))
-    best, best_err, best_rms = None, math.inf, np.zeros(0)
-    for map_T_camera in candidates:
-        camera_T_map = invert(map_T_camera)
-        rms = _reprojection_rms(camera, [camera_T_map @ placed[d.id] for d in known], known)
-        err = float(np.sum(np.minimum(rms, LOCALIZE_CAP_PX)))  # a misread tag costs the cap
-        if err < best_err:
-            best, best_err, best_rms = map_T_camera, err, rms
-    if best is None:
-        return None
-    known = [d for d, e in zip(known, best_rms, strict=True) if e < LOCALIZE_INLIER_PX]
+    candidates = np.stack(
+        [placed[d.id] @ invert(T) for d in known for T in (d.camera_T_tag, d.camera_T_tag_alt)]
+    )  # (C, 4, 4) map_T_camera
+    corners_map = np.concatenate([Tag(d.id, d.size, placed[d.id]).corners_map() for d in known])
+    measured = np.concatenate([d.corners for d in known])  # (4 n, 2)
+    R = np.swapaxes(candidates[:, :3, :3], 1, 2)  # camera_R_map
+    t = -np.einsum("cij,cj->ci", R, candidates[:, :3, 3])
+    pts = np.einsum("cij,nj->cni", R, corners_map) + t[:, None, :]  # (C, 4 n, 3)
+    behind = pts[..., 2] <= 1e-6
+    pts[..., 2] = np.maximum(pts[..., 2], 1e-6)
+    px = camera.project(pts.reshape(-1, 3)).reshape(len(candidates), -1, 2)
+    sq = np.sum((px - measured[None]) ** 2, axis=2)
+    sq[behind] = np.inf
+    rms = np.sqrt(sq.reshape(len(candidates), len(known), 4).mean(axis=2))  # (C, n)
+    cost = np.minimum(rms, LOCALIZE_CAP_PX).sum(axis=1)  # a misread tag costs the cap
+    best_index = int(np.argmin(cost))
+    best = candidates[best_index]
+    known = [d for d, e in zip(known, rms[best_index], strict=True) if e < LOCALIZE_INLIER_PX]
     if len(known) >= 2:
         obj = np.concatenate([Tag(d.id, d.size, placed[d.id]).corners_map() for d in known])
         img = np.concatenate([d.corners for d in known])
@@ -567,38 +600,44 @@ def _initialize(
     seeds: dict[int, np.ndarray],
     config: MappingConfig,
 ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """Walk the co-visibility graph from the seed tags: (cameras, tags) placed."""
+    """Walk the co-visibility graph from the seed tags: (cameras, tags) placed.
+
+    Rounds: localize every keyframe that sees two placed tags or one unambiguous
+    one (most placed tags first), then place every tag those keyframes see; only
+    when nothing moves are keyframes with a single ambiguous placed tag let in."""
     placed = dict(seeds)
     cameras: dict[int, np.ndarray] = {}
-    waiting = {kf.index: kf for kf in keyframes}
+    by_index = {kf.index: kf for kf in keyframes}
+    tag_keyframes: dict[int, list[int]] = {}
+    for kf in keyframes:
+        for i in kf.tags:
+            tag_keyframes.setdefault(i, []).append(kf.index)
+    candidates = {k for i in seeds for k in tag_keyframes.get(i, [])}
+    views: dict[int, list[tuple[np.ndarray, TagDetection]]] = {}
     allow_ambiguous = False
-    while waiting:
-        progressed = False
+    while candidates:
         ready = []
-        for kf in waiting.values():
-            known = [d for i, d in kf.tags.items() if i in placed]
-            if len(known) >= 2 or (
-                known and (allow_ambiguous or known[0].ambiguity <= config.max_ambiguity)
-            ):
-                ready.append(kf)
-        for kf in sorted(ready, key=lambda k: -sum(i in placed for i in k.tags)):
-            map_T_camera = _localize_camera(camera, kf, placed)
-            if map_T_camera is not None:
-                cameras[kf.index] = map_T_camera
-                del waiting[kf.index]
-                progressed = True
-        views: dict[int, list[tuple[np.ndarray, TagDetection]]] = {}
-        for kf in keyframes:
-            if kf.index in cameras:
-                for i, d in kf.tags.items():
-                    if i not in placed:
-                        views.setdefault(i, []).append((cameras[kf.index], d))
-        for tag_id, tag_views in views.items():
-            map_T_tag = _choose_tag_pose(tag_views, config.max_ambiguity, need_support=False)
+        for k in candidates:
+            known = [d for i, d in by_index[k].tags.items() if i in placed]
+            if len(known) >= 2 or allow_ambiguous or known[0].ambiguity <= config.max_ambiguity:
+                ready.append((len(known), k))
+        localized = False
+        for _, k in sorted(ready, reverse=True):
+            map_T_camera = _localize_camera(camera, by_index[k], placed)
+            candidates.discard(k)
+            if map_T_camera is None:
+                continue
+            cameras[k] = map_T_camera
+            localized = True
+            for i, d in by_index[k].tags.items():
+                if i not in placed:
+                    views.setdefault(i, []).append((map_T_camera, d))
+        for tag_id in list(views):
+            map_T_tag = _choose_tag_pose(views.pop(tag_id), config.max_ambiguity, False)
             if map_T_tag is not None:
                 placed[tag_id] = map_T_tag
-                progressed = True
-        if progressed:
+                candidates.update(k for k in tag_keyframes[tag_id] if k not in cameras)
+        if localized:
             allow_ambiguous = False
         elif not allow_ambiguous:
             allow_ambiguous = True
@@ -734,6 +773,8 @@ def build_map(
     # second pass: re-pick IPPE twins against the optimum and drop outliers
     cam_opt, tag_opt = _poses(result, cameras, placed)
     changed = _repick_twins(measurements, cam_opt, tag_opt)
+    if config.factors == "corners":  # corner factors do not use the twins
+        changed = 0
     if config.factors == "range":  # no camera orientation to reproject with: kernel only
         kept, dropped = measurements, []
     else:
@@ -1033,7 +1074,7 @@ class Mapper:
         self.prior = prior
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
-        params.relinearizeSkip = 1
+        params.relinearizeSkip = ISAM2_RELINEARIZE_SKIP
         self._isam = gtsam.ISAM2(params)
         self._builder = _GraphBuilder(camera, config)
         self._selector = _KeyframeSelector(config)
@@ -1157,6 +1198,11 @@ class Mapper:
         return list(self._update_s)
 
     def _estimate(self) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+        if self._seeded:
+            for _ in range(ISAM2_SETTLE_UPDATES):
+                self._isam.update(
+                    gtsam.NonlinearFactorGraph(), gtsam.Values(), force_relinearize=True
+                )
         estimate = self._isam.calculateEstimate()
         return _poses(estimate, self._cameras, self._tags)
 
