@@ -376,22 +376,21 @@ def test_tank_corner_sim_meets_the_corner_target():
     """The simulated tank at 1280x720 (haze, blur, noise, lens distortion):
     median corner error vs the projected true corners <= 0.12 px (target);
     we measure about 0.085 px, pupil-apriltags 0.11 px, cv2.aruco 0.3-0.7 px."""
-    render = pytest.importorskip("tagdock.sim.render")
-    scenes = pytest.importorskip("tagdock.sim.scenes")
-    sc = scenes.get_scene("tank_corner")
+    sim = pytest.importorskip("tagdock.sim")
+    sc = sim.get_scene("tank_corner")
     camera = sc.camera_for(1280, 720)
     detector = Detector(camera, sc.spec)
     errors, seen, found = [], 0, 0
     for k, (_, map_T_camera) in enumerate(sc.trajectory(4, seed=0)):
-        image = render.render(sc, camera, map_T_camera, np.random.default_rng(k))
-        visible = render.visible_tags(sc, camera, map_T_camera, min_side_px=15)
+        image = sim.render(sc, camera, map_T_camera, np.random.default_rng(k))
+        visible = sim.visible_tags(sc, camera, map_T_camera, min_side_px=15)
         frame = detector.detect(image)
         got = {d.id: d.corners for d in frame.tags}
         seen += len(visible)
         for tag_id in visible:
             if tag_id in got:
                 found += 1
-                truth = render.project_tag_corners(sc.tag_map[tag_id], camera, map_T_camera)
+                truth = sim.project_tag_corners(sc.tag_map[tag_id], camera, map_T_camera)
                 errors.append(np.linalg.norm(got[tag_id] - truth, axis=1))
     assert seen >= 20
     assert found == seen
