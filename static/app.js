@@ -101,6 +101,10 @@ function renderStatus(s) {
     if (v.last_pose && state.lastPoseAt === null) renderPose(v.last_pose, v.tags_in_view);
     if (!state.tags.length) $("tags-in-view").textContent = v.tags_in_view.length ? v.tags_in_view.join(", ") : "none";
   }
+  const others = Object.values(s.vehicles || {}).filter((o) => o.name !== s.vehicle);
+  $("other-vehicles").textContent = others.length
+    ? others.map((o) => `${o.name} (${o.alive ? "alive" : "lost"}, ${o.frames} frames)`).join(", ")
+    : "none";
   setPill("pill-map", s.map_version ? `map: v${s.map_version} (${s.map_tags} tags)` : "map: none", s.map_version ? "ok" : "warn");
   setupViewer(s);
   for (const job of s.remap || []) renderJob(job);
