@@ -430,7 +430,7 @@ class Detector:
             if c.decode_rejected and len(rejected_cv):
                 q = np.array([x.reshape(4, 2) for x in rejected_cv], dtype=np.float64)
                 unread.append((_clockwise((q + 0.5) * scale - 0.5), scale[0]))
-            if not c.pyramid or small.shape[1] < 2 * COARSE_MIN_WIDTH:
+            if not c.pyramid or min(small.shape[1] / COARSE_MIN_WIDTH, small.shape[0] / 16) < 2:
                 break
             small = cv2.resize(
                 small, (small.shape[1] // 2, small.shape[0] // 2), interpolation=cv2.INTER_AREA

@@ -558,6 +558,8 @@ def test_gates_are_configurable_and_counted(shared_data):
         (np.indices((480, 640)).sum(axis=0) // 8 % 2 * 255).astype(np.uint8),  # checkerboard
         np.zeros((1, 1), np.uint8),
         np.zeros((3, 5, 1), np.uint8),
+        np.zeros((1, 391), np.uint8),
+        np.full((600, 2), 200, np.uint8),
     ],
 )
 def test_garbage_frames_do_not_raise(image):
