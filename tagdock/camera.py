@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from tagdock.errors import CameraError
+from tagdock.jsonio import loads_strict
 
 MODELS = ("pinhole", "fisheye")
 _PINHOLE_DISTORTION_LENGTHS = (4, 5, 8)
@@ -210,9 +211,11 @@ def load_camera(path: str | Path) -> CameraModel:
     suffix = path.suffix.lower()
     if suffix == ".json":
         try:
-            data = json.loads(path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise CameraError(f"{path}: not valid JSON ({exc})") from None
+            data = loads_strict(path.read_bytes())
+        except (OSError, UnicodeDecodeError) as exc:
+            raise CameraError(f"{path}: cannot read ({exc})") from None
+        except ValueError as exc:
+            raise CameraError(f"{path}: {exc}") from None
         return parse_camera(data, str(path))
     if suffix == ".xml":
         return load_opencv_calibration(path)

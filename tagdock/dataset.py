@@ -23,6 +23,7 @@ from tagdock.camera import CameraModel, parse_camera
 from tagdock.detect import DICTIONARIES, TagSpec
 from tagdock.errors import CameraError, DatasetError, MapError
 from tagdock.geometry import pose_to_transform, transform_to_pose
+from tagdock.jsonio import loads_strict
 from tagdock.tagmap import TagMap, load_map, save_map, write_text_atomic
 
 FRAMES_HEADER = ["timestamp", "image"]
@@ -91,19 +92,13 @@ def read_image(path: Path) -> np.ndarray:
 
 def _read_json(path: Path) -> Any:
     try:
-        return json.loads(path.read_text(), parse_constant=_reject_constant)
+        return loads_strict(path.read_bytes())
     except FileNotFoundError:
         raise DatasetError(f"{path}: required file is missing") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{path}: cannot read ({exc})") from None
-    except json.JSONDecodeError as exc:
-        raise DatasetError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except ValueError as exc:
         raise DatasetError(f"{path}: {exc}") from None
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"non-finite number {name} is not allowed")
 
 
 def parse_tags_json(data: Any, source: str = "tags.json") -> TagSpec:

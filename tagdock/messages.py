@@ -7,7 +7,6 @@ payload: garbage raises :class:`MessageError` with a one-line reason.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any, Literal, TypeVar
 
@@ -17,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from tagdock.detect import TagDetection
 from tagdock.errors import MessageError
 from tagdock.geometry import pose_to_transform, transform_to_pose
+from tagdock.jsonio import loads_strict
 
 Vector3 = list[float]
 Quaternion = list[float]
@@ -234,9 +234,11 @@ def decode(model: type[M], payload: bytes | str, what: str | None = None) -> M:
     """Parse a JSON payload into ``model``; MessageError with one line otherwise."""
     name = what or model.__name__
     try:
-        data = json.loads(payload, parse_constant=_reject_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
-        raise MessageError(f"{name}: not a JSON object ({exc})") from None
+        data = loads_strict(payload)
+    except UnicodeDecodeError:
+        raise MessageError(f"{name}: payload is not UTF-8 text") from None
+    except ValueError as exc:
+        raise MessageError(f"{name}: {exc}") from None
     if not isinstance(data, dict):
         raise MessageError(f"{name}: not a JSON object")
     try:
@@ -250,7 +252,3 @@ def decode(model: type[M], payload: bytes | str, what: str | None = None) -> M:
 def encode(message: BaseModel) -> bytes:
     """UTF-8 JSON bytes of a message."""
     return message.model_dump_json().encode()
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"non-finite number {name}")

@@ -20,6 +20,7 @@ import numpy as np
 
 from tagdock.errors import MapError
 from tagdock.geometry import QUATERNION_NORM_TOLERANCE, pose_to_transform, transform_to_pose
+from tagdock.jsonio import loads_strict
 
 MAP_FORMAT = "tagdock-map"
 MAP_VERSION = 1
@@ -198,18 +199,12 @@ def loads_map(text: str | bytes, source: str = "map") -> TagMap:
     try:
         if isinstance(text, bytes):
             text = text.decode("utf-8")
-        data = json.loads(text, parse_constant=_reject_constant)
+        data = loads_strict(text)
     except UnicodeDecodeError:
         raise MapError(f"{source}: not UTF-8 text") from None
-    except json.JSONDecodeError as exc:
-        raise MapError(f"{source}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     except ValueError as exc:
         raise MapError(f"{source}: {exc}") from None
     return parse_map(data, source)
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"non-finite number {name} is not allowed")
 
 
 def load_map(path: str | Path) -> TagMap:

@@ -98,13 +98,8 @@ VALID: dict[type[BaseModel], dict] = {
 MODELS = list(VALID)
 MODEL_IDS = [model.__name__ for model in MODELS]
 
-# Numbers too large for a double (1e999) become inf in json.loads. The typed float
-# fields reject them, but fields typed as free-form JSON (dict[str, Any]) and extra
-# fields keep the inf (and encode() then writes it as null). Fix in
-# tagdock/messages.py, decode(): json.loads(..., parse_float=<raise on non-finite>).
-HUGE_NUMBER_GAP = pytest.mark.xfail(
-    strict=True, reason="decode() keeps 1e999 as inf in free-form and extra fields"
-)
+# Numbers too large for a double (1e999) would become inf in json.loads; decode()
+# refuses them in every field, free-form (dict[str, Any]) and extra fields included.
 FREE_FORM = {(m.StatusMsg, "camera_model"), (m.RemapJobInfo, "report")}
 
 NON_FINITE = ["NaN", "Infinity", "-Infinity", "1e999", "-1e999"]
@@ -193,7 +188,6 @@ HUGE_CASES = [pytest.param(model, ("extra",), id=f"{model.__name__}.extra") for 
 ]
 
 
-@HUGE_NUMBER_GAP
 @pytest.mark.parametrize(("model", "path"), HUGE_CASES)
 def test_numbers_too_large_for_a_double_are_rejected_everywhere(model, path):
     data = {**VALID[model], "extra": 1.0}
@@ -271,15 +265,11 @@ def test_near_misses_of_valid_payloads(model, data):
     _check(model, json.dumps(payload))
 
 
-# Deeply nested JSON: json.loads raises RecursionError (not ValueError), which
-# neither decode() nor loads_map() turn into their one-line errors. Fix: catch
-# RecursionError beside ValueError in tagdock/messages.py decode() and in the
-# map parser (tagdock/tagmap.py loads_map).
+# Deeply nested JSON: json.loads raises RecursionError (not ValueError); decode() and
+# loads_map() turn it into their one-line errors.
 DEEP = [b"[" * 100_000, b'{"a":' * 100_000]
-DEEP_GAP = pytest.mark.xfail(strict=True, reason="RecursionError escapes on deep nesting")
 
 
-@DEEP_GAP
 @pytest.mark.parametrize("payload", DEEP, ids=["arrays", "objects"])
 @pytest.mark.parametrize("model", [m.PoseMsg, m.DetectionsMsg, m.StatusMsg], ids=str)
 def test_deeply_nested_json_is_a_message_error(model, payload):
@@ -287,7 +277,6 @@ def test_deeply_nested_json_is_a_message_error(model, payload):
         m.decode(model, payload)
 
 
-@DEEP_GAP
 @pytest.mark.parametrize("payload", DEEP, ids=["arrays", "objects"])
 def test_a_deeply_nested_map_payload_is_a_map_error(payload):
     from tagdock.errors import MapError
@@ -481,7 +470,6 @@ def test_garbage_on_every_subscribed_key_is_counted_and_survived(stack):
 
 @pytest.mark.slow
 @pytest.mark.timeout(120)
-@DEEP_GAP
 def test_a_deeply_nested_map_does_not_stop_the_agent(stack):
     session = _attacker(stack)
     try:
