@@ -43,6 +43,7 @@ from tagdock.camera import CameraModel, load_camera
 from tagdock.dataset import parse_tags_json
 from tagdock.detect import Detector, DetectorConfig, TagDetection, TagSpec
 from tagdock.errors import MapError, TagdockError
+from tagdock.geometry import matrix_to_quaternion_xyzw
 from tagdock.localize import LocalizationResult, Localizer
 from tagdock.messages import LinkState, PoseMsg, StatusMsg
 from tagdock.tagmap import TagMap, load_map, loads_map, save_map
@@ -465,32 +466,11 @@ class Agent:
             log.warning("status not published: %s", exc)
 
 
-def quaternion_xyzw(R: np.ndarray | list[list[float]]) -> list[float]:
-    """``[x, y, z, w]`` (w >= 0) of a rotation matrix; a fast scalar version of
-    :func:`tagdock.geometry.matrix_to_quaternion_xyzw` for the per-frame payloads."""
-    rows = R.tolist() if isinstance(R, np.ndarray) else R
-    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = (r[:3] for r in rows[:3])
-    trace = m00 + m11 + m22
-    if trace > 0:
-        s = 2.0 * math.sqrt(trace + 1.0)
-        q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
-    elif m00 > m11 and m00 > m22:
-        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
-        q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
-    elif m11 > m22:
-        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
-        q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
-        q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
-    norm = math.sqrt(sum(v * v for v in q))
-    sign = -1.0 if q[3] < 0 else 1.0
-    return [sign * v / norm for v in q]
-
-
 def _transform_json(a_T_b: np.ndarray) -> dict[str, list[float]]:
-    rows = a_T_b.tolist()
-    return {"position": [r[3] for r in rows[:3]], "quaternion_xyzw": quaternion_xyzw(rows)}
+    return {
+        "position": a_T_b[:3, 3].tolist(),
+        "quaternion_xyzw": matrix_to_quaternion_xyzw(a_T_b).tolist(),
+    }
 
 
 def detections_payload(stamp: float, frame: int, tags: list[TagDetection]) -> bytes:

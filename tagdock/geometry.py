@@ -12,6 +12,8 @@ Conventions, stated once:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -57,9 +59,26 @@ def quaternion_xyzw_to_matrix(quaternion_xyzw: np.ndarray) -> np.ndarray:
 
 
 def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
-    """Quaternion ``[x, y, z, w]`` with ``w >= 0`` of a rotation matrix."""
-    q = Rotation.from_matrix(np.asarray(rotation, dtype=float)).as_quat()
-    return -q if q[3] < 0 else q
+    """Quaternion ``[x, y, z, w]`` with ``w >= 0`` of a rotation matrix.
+
+    Shepperd's method on plain floats (scipy's ``Rotation`` costs ~0.7 ms a call,
+    too much for per-frame payloads)."""
+    (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = np.asarray(rotation, float)[:3, :3].tolist()
+    trace = m00 + m11 + m22
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = ((m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s)
+    elif m00 > m11 and m00 > m22:
+        s = 2.0 * math.sqrt(1.0 + m00 - m11 - m22)
+        q = (0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s)
+    elif m11 > m22:
+        s = 2.0 * math.sqrt(1.0 + m11 - m00 - m22)
+        q = ((m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m22 - m00 - m11)
+        q = ((m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s)
+    out = np.array(q) / math.sqrt(sum(v * v for v in q))
+    return -out if out[3] < 0 else out
 
 
 def pose_to_transform(position: np.ndarray, quaternion_xyzw: np.ndarray) -> np.ndarray:

@@ -455,20 +455,9 @@ def test_agent_script_runs_as_a_file():
 
 
 def test_fast_payloads_match_the_wire_models(dataset):
-    from onboard.agent import detections_payload, quaternion_xyzw
+    from onboard.agent import detections_payload
     from tagdock.detect import Detector
-    from tagdock.geometry import quaternion_xyzw_to_matrix
     from tagdock.messages import DetectionsMsg
-
-    rng = np.random.default_rng(9)
-    from scipy.spatial.transform import Rotation
-
-    for R in Rotation.random(200, random_state=rng).as_matrix():
-        q = quaternion_xyzw(R)
-        assert q[3] >= 0 and abs(np.linalg.norm(q) - 1) < 1e-12
-        np.testing.assert_allclose(quaternion_xyzw_to_matrix(np.array(q)), R, atol=1e-12)
-    for R in (np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0])):  # w = 0 cases
-        np.testing.assert_allclose(quaternion_xyzw_to_matrix(np.array(quaternion_xyzw(R))), R)
 
     ds = open_dataset(dataset)
     frame = next(ds.iter_frames())
