@@ -239,7 +239,11 @@ def run(args: argparse.Namespace) -> dict:
             "zenoh_delivery_p99": pct(monitor.delivery_ms, 99) if monitor else math.nan,
             "rest_status_p50": pct(rest_ms, 50),
             "rest_status_p99": pct(rest_ms, 99),
+            # growth with the stored data shows as a later p50 well above the early one
+            "rest_status_first_fifth_p50": pct(rest_ms[: max(1, len(rest_ms) // 5)], 50),
+            "rest_status_last_fifth_p50": pct(rest_ms[-max(1, len(rest_ms) // 5) :], 50),
         },
+        "load_average_end": os.getloadavg()[0],
         "work": str(work),
     }
     for name, samples in rss.items():
@@ -291,6 +295,10 @@ def table(r: dict) -> str:
         f"{lat['zenoh_delivery_p99']:.2f} |",
         f"| topside GET /api/status | {lat['rest_status_p50']:.1f} | "
         f"{lat['rest_status_p99']:.1f} |",
+        f"| ... first fifth / last fifth of the run (p50) | "
+        f"{lat['rest_status_first_fifth_p50']:.1f} / {lat['rest_status_last_fifth_p50']:.1f} | |",
+        "",
+        f"load average at the end: {r['load_average_end']:.1f} on {os.cpu_count()} cores",
     ]
     return "\n".join(lines)
 
