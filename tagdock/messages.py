@@ -21,8 +21,6 @@ from tagdock.jsonio import loads_strict
 Vector3 = list[float]
 Quaternion = list[float]
 
-# Dropout reasons (CONTRACT.md / ARCHITECTURE.md): every frame without a fix has one.
-DROPOUT_REASONS = ("no_tags", "too_few_tags", "ambiguous", "outlier", "no_map")
 
 
 class Message(BaseModel):
@@ -146,7 +144,7 @@ class PoseMsg(Message):
     quaternion_xyzw: Quaternion | None = Field(default=None, min_length=4, max_length=4)
     covariance: list[list[float]] | None = None
     tags_used: list[int] = Field(default_factory=list)
-    reason: str | None = None
+    reason: str | None = None  # a tagdock.localize.Reason for dropouts
     tags_rejected: dict[str, str] = Field(default_factory=dict)
     propagated: bool = False
     reprojection_rms: float | None = None

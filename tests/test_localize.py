@@ -263,12 +263,6 @@ def test_covariance_matches_gtsam_marginals(camera):
     assert np.allclose(result.covariance / scale, covariance / scale, atol=2e-3)
 
 
-def test_reasons_match_the_wire_messages():
-    from tagdock.messages import DROPOUT_REASONS
-
-    assert {r.value for r in Reason} == set(DROPOUT_REASONS)
-
-
 def test_position_covariance_in_the_map_frame():
     rng = np.random.default_rng(5)
     tag_map = corner_map()
