@@ -628,6 +628,7 @@ def _homography(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
 
 _NEXT = np.array([1, 2, 3, 0])
 _PREV = np.array([3, 0, 1, 2])
+_OPPOSITE = np.array([[2, 3], [3, 0], [0, 1], [1, 2]])  # the far corners of side j
 
 
 class LensTable:
@@ -743,11 +744,16 @@ def refine_edges(
     for iteration in range(iterations):
         side = (corners[:, _NEXT] - corners).reshape(n_sides, 2)
         length = np.maximum(np.hypot(side[:, 0], side[:, 1]), 1e-9)  # (S,)
-        normal = np.stack([side[:, 1], -side[:, 0]], axis=1) / length[:, None]  # outward
-        module = length / modules
-        half = np.clip(0.6 * module, 1.0, 8.0)
+        normal = side[:, ::-1] * (np.array([1.0, -1.0]) / length[:, None])  # outward
+        # the black band's width across this side: the tag's extent across it
+        # (foreshortened tags have thin bands along their long sides)
+        across = np.abs(
+            ((corners[:, _OPPOSITE] - corners[:, :, None]) * normal.reshape(k, 4, 1, 2)).sum(axis=3)
+        ).mean(axis=2)
+        module = across.reshape(n_sides) / modules
+        half = np.minimum(np.maximum(0.6 * module, 1.0), 8.0)
         if iteration == 0:
-            half = np.clip(np.maximum(half, initial_side + 0.5), 1.0, np.maximum(module, 1.0))
+            half = np.minimum(np.maximum(half, initial_side + 0.5), np.maximum(module, 1.0))
         margin = np.minimum(np.maximum(half + 1.5, 0.08 * length), 0.35 * length) / length
         t = margin[:, None] + (1.0 - 2.0 * margin[:, None]) * along  # (S, P)
         start = line_corners.reshape(n_sides, 2)
@@ -772,16 +778,16 @@ def refine_edges(
             cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_REPLICATE,
         ).astype(np.float32)
-        dark = prof[:, :end].mean(axis=1)
-        contrast = prof[:, -end:].mean(axis=1) - dark
+        dark = prof[:, :end].sum(axis=1) * (1.0 / end)
+        contrast = prof[:, -end:].sum(axis=1) * (1.0 / end) - dark
         level = dark + 0.5 * contrast
-        idx = np.clip((prof < level[:, None]).sum(axis=1), 1, samples - 1)
+        idx = np.minimum(np.maximum((prof < level[:, None]).sum(axis=1), 1), samples - 1)
         lo = prof[rows, idx - 1]
         hi = prof[rows, idx]
-        frac = np.clip((level - lo) / np.where(hi > lo, hi - lo, 1.0), 0.0, 1.0)
+        frac = np.minimum(np.maximum((level - lo) / np.where(hi > lo, hi - lo, 1.0), 0.0), 1.0)
         offset = (steps[idx - 1] + frac * spacing).reshape(n_sides, profiles) * half[:, None]
         contrast = contrast.reshape(n_sides, profiles)
-        floor = 0.3 * np.maximum(contrast, 0.0).reshape(k, -1).mean(axis=1)
+        floor = (0.3 / (4 * profiles)) * np.maximum(contrast, 0.0).reshape(k, -1).sum(axis=1)
         usable = (
             inside.reshape(n_sides, profiles)
             & (contrast > np.maximum(3.0, np.repeat(floor, 4))[:, None])
@@ -792,13 +798,13 @@ def refine_edges(
             edge = lens.undistort(edge.reshape(-1, 2)).reshape(edge.shape) * scale
         lines = _fit_lines(edge, np.where(usable, contrast, 0.0), robust=iteration >= 1)
         lines = lines.reshape(k, 4, 3)
-        enough = np.all(usable.sum(axis=1).reshape(k, 4) >= min_points, axis=1)
+        enough = (usable.sum(axis=1).reshape(k, 4) >= min_points).all(axis=1)
         new_line = _intersect(lines)  # (K, 4, 2)
-        finite = np.all(np.isfinite(new_line), axis=(1, 2))
+        finite = np.isfinite(new_line).all(axis=(1, 2))
         new_line = np.where(finite[:, None, None], new_line, line_corners)
         new_corners = lens.distort(new_line / scale) if lens is not None else new_line
         moved = np.abs(new_corners - quads).max(axis=(1, 2))
-        limit = np.maximum(2.0 * initial + 1.0, 0.2 * length.reshape(k, 4).mean(axis=1))
+        limit = np.maximum(2.0 * initial + 1.0, 0.05 * length.reshape(k, 4).sum(axis=1))
         ok &= enough & finite & (moved < limit)
         change = np.abs(new_corners - corners)[ok].max(initial=0.0)
         corners = np.where(ok[:, None, None], new_corners, corners)
