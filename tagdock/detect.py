@@ -13,7 +13,7 @@ corner refinement; quads it could not read there are decoded again at full
 resolution (:func:`decode_quads`); every quad's corners
 are then refined at full resolution by fitting its four outer edges
 (:func:`refine_edges`): median errors of a few hundredths of a pixel on exact
-synthetic tags, about 0.09 px on the simulated tank, where cv2.aruco's own
+synthetic tags, about 0.08 px on the simulated tank, where cv2.aruco's own
 refinements are off by 0.3-0.8 px and biased inward on blurred tags.
 
 Per tag, ``solvePnPGeneric(..., SOLVEPNP_IPPE_SQUARE)`` gives ``camera_T_tag``

@@ -375,7 +375,7 @@ def test_lens_table_matches_exact_undistortion():
 def test_tank_corner_sim_meets_the_corner_target():
     """The simulated tank at 1280x720 (haze, blur, noise, lens distortion):
     median corner error vs the projected true corners <= 0.12 px (target);
-    we measure about 0.085 px, pupil-apriltags 0.11 px, cv2.aruco 0.3-0.7 px."""
+    we measure about 0.08 px, pupil-apriltags 0.11 px, cv2.aruco 0.3-0.7 px."""
     sim = pytest.importorskip("tagdock.sim")
     sc = sim.get_scene("tank_corner")
     camera = sc.camera_for(1280, 720)
