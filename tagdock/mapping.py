@@ -528,6 +528,8 @@ def _localize_camera(
     best_index = int(np.argmin(cost))
     best = candidates[best_index]
     known = [d for d, e in zip(known, rms[best_index], strict=True) if e < LOCALIZE_INLIER_PX]
+    if not known:  # no placed tag agrees with any twin: not localized
+        return None
     if len(known) >= 2:
         obj = np.concatenate([Tag(d.id, d.size, placed[d.id]).corners_map() for d in known])
         img = np.concatenate([d.corners for d in known])
@@ -820,6 +822,13 @@ def build_map(
     return MappingResult(tag_map, report)
 
 
+def _first_line(exc: BaseException) -> str:
+    """The first non-empty line of an exception's message (GTSAM's start with one
+    empty line)."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__
+
+
 def _finite(value: float) -> float | None:
     value = float(value)
     return value if math.isfinite(value) else None
@@ -872,7 +881,7 @@ def _solve(
     try:
         result = optimizer.optimize()
     except RuntimeError as exc:
-        raise MappingError(f"the optimizer failed: {str(exc).splitlines()[0]}") from None
+        raise MappingError(f"the optimizer failed: {_first_line(exc)}") from None
     return result, graph, int(optimizer.iterations())
 
 
@@ -954,7 +963,7 @@ def _marginal_covariances(
             out[j] = 0.5 * (cov + cov.T)
         return out, None
     except RuntimeError as exc:
-        return {}, f"marginals failed: {str(exc).splitlines()[0]}"
+        return {}, f"marginals failed: {_first_line(exc)}"
 
 
 def _assemble(
@@ -1075,6 +1084,7 @@ class Mapper:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(ISAM2_RELINEARIZE_THRESHOLD)
         params.relinearizeSkip = ISAM2_RELINEARIZE_SKIP
+        params.setFactorization("QR")
         self._isam = gtsam.ISAM2(params)
         self._builder = _GraphBuilder(camera, config)
         self._selector = _KeyframeSelector(config)
@@ -1149,11 +1159,20 @@ class Mapper:
         self._cameras[kf.index] = map_T_camera
         camera_T_map = invert(map_T_camera)
         new: list[_Measurement] = []
+        predicted = {i: camera_T_map @ self._tags[i] for i in kf.tags if i in self._tags}
+        fits = dict(
+            zip(
+                predicted,
+                _reprojection_rms(
+                    self.camera, list(predicted.values()), [kf.tags[i] for i in predicted]
+                ),
+                strict=True,
+            )
+        )
         for i, d in kf.tags.items():
-            if i in self._tags:
-                new.append(
-                    _Measurement(kf.index, i, d, _pick_twin(d, camera_T_map @ self._tags[i]))
-                )
+            if i in predicted:
+                if fits[i] <= self.config.reject_px:  # else: an outlier, left out
+                    new.append(_Measurement(kf.index, i, d, _pick_twin(d, predicted[i])))
                 continue
             if self.prior is not None and i in self.prior:  # surveyed: placed where it is
                 map_T_tag = self.prior[i].map_T_tag
@@ -1189,7 +1208,7 @@ class Mapper:
         try:
             self._isam.update(graph, values)
         except RuntimeError as exc:
-            raise MappingError(f"iSAM2 update failed: {str(exc).splitlines()[0]}") from None
+            raise MappingError(f"iSAM2 update failed: {_first_line(exc)}") from None
         self._update_s.append(time.perf_counter() - t0)
 
     @property
