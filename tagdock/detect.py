@@ -869,6 +869,8 @@ def to_grey(image: np.ndarray) -> np.ndarray:
     """uint8 grey view of a grey or BGR image."""
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
         raise DetectionError("image must be a uint8 numpy array")
+    if image.size == 0:
+        raise DetectionError(f"image is empty (shape {image.shape})")
     if image.ndim == 2:
         return image
     if image.ndim == 3 and image.shape[2] == 3:

@@ -173,12 +173,7 @@ def test_arbitrary_small_images(detector, image):
         np.zeros((10, 10), np.float32),
         np.zeros((10, 10, 4), np.uint8),
         np.zeros((10,), np.uint8),
-        pytest.param(
-            np.zeros((0, 0), np.uint8),
-            marks=pytest.mark.xfail(
-                strict=True, reason="detect.py: ZeroDivisionError in _find_quads on 0x0"
-            ),
-        ),
+        np.zeros((0, 0), np.uint8),
         [[0, 1], [1, 0]],
     ],
     ids=["float", "four-channel", "one-dim", "empty", "list"],
