@@ -9,6 +9,7 @@ current map exist; the live event stream (SSE, never ends) is left out.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -44,17 +45,19 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def topside(tmp_path_factory) -> str:
-    """A topside process (HTTP and Zenoh on loopback, no viewer); its base URL."""
-    data = tmp_path_factory.mktemp("topside-data")
+@contextlib.contextmanager
+def _topside(data: Path, *flags: str, env: dict | None = None, host: str = "127.0.0.1"):
+    """A topside process (no viewer) with ``flags``; yields its base URL."""
     port = _free_port()
     cmd = [
-        sys.executable, "-m", "topside.server", "--host", "127.0.0.1", "--port", str(port),
-        "--listen", f"tcp/127.0.0.1:{_free_port()}", "--no-viewer", "--data", str(data),
+        sys.executable, "-m", "topside.server", "--host", host, "--port", str(port),
+        "--no-viewer", "--data", str(data), *flags,
     ]  # fmt: skip
+    data.mkdir(parents=True, exist_ok=True)
     log = (data / "topside.log").open("w")
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})}
+    )
     url = f"http://127.0.0.1:{port}"
     try:
         end = time.monotonic() + 30
@@ -67,8 +70,6 @@ def topside(tmp_path_factory) -> str:
                 pass
             assert time.monotonic() < end, "the topside did not come up in 30 s"
             time.sleep(0.2)
-        for _ in range(2):
-            assert httpx.put(f"{url}/api/map", json=MAP, timeout=10).status_code == 200
         yield url
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -78,7 +79,16 @@ def topside(tmp_path_factory) -> str:
             proc.kill()
             proc.wait()
         log.close()
-    assert proc.returncode is not None
+
+
+@pytest.fixture(scope="module")
+def topside(tmp_path_factory) -> str:
+    """A topside process (HTTP and Zenoh on loopback) with two stored maps; its URL."""
+    data = tmp_path_factory.mktemp("topside-data")
+    with _topside(data, "--listen", f"tcp/127.0.0.1:{_free_port()}") as url:
+        for _ in range(2):
+            assert httpx.put(f"{url}/api/map", json=MAP, timeout=10).status_code == 200
+        yield url
 
 
 def _openapi() -> dict:
@@ -109,6 +119,14 @@ def test_no_operation_answers_with_a_server_error(case, topside):
         assert isinstance(body, dict) and "detail" in body, body
 
 
+@pytest.mark.parametrize("method", ["GET", "POST"])
+def test_a_version_too_large_for_sqlite_is_a_4xx(topside, method):
+    suffix = "" if method == "GET" else "/publish"
+    for version in (2**64, -(2**63) - 1, 2**63):
+        r = httpx.request(method, f"{topside}/api/maps/{version}{suffix}", timeout=10)
+        assert 400 <= r.status_code < 500, (version, r.status_code)
+
+
 def test_the_schema_covers_the_contract(topside):
     served = httpx.get(f"{topside}/openapi.json", timeout=10).json()
     assert served["paths"].keys() == _openapi()["paths"].keys()  # we fuzz what is served
@@ -127,3 +145,72 @@ def test_stored_versions_survive_the_fuzzing(topside):
     first = httpx.get(f"{topside}/api/maps/{versions[0]['version']}", timeout=10).json()
     assert [t["id"] for t in first["tags"]] == [0, 5]
     json.dumps(first)
+
+
+# --- HTTP hardening, tested from outside ------------------------------------------------
+
+
+def _run_topside(tmp_path: Path, *flags: str, env: dict | None = None) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "topside.server", "--no-viewer", "--no-zenoh",
+           "--data", str(tmp_path / "data"), "--port", str(_free_port()), *flags]  # fmt: skip
+    clean = {k: v for k, v in os.environ.items() if k != "TAGDOCK_TOKEN"}
+    return subprocess.Popen(
+        cmd, cwd=ROOT, env={**clean, **(env or {})}, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def test_a_non_loopback_bind_without_a_token_is_refused(tmp_path):
+    proc = _run_topside(tmp_path, "--host", "0.0.0.0")
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode != 0
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "token" in lines[0].lower(), err
+
+
+def test_a_token_guards_every_state_changing_request(tmp_path):
+    token = "s3cret-token"
+    with _topside(tmp_path / "data", "--no-zenoh", env={"TAGDOCK_TOKEN": token}) as url:
+        good = {"Authorization": f"Bearer {token}"}
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": token}):
+            r = httpx.put(f"{url}/api/map", json=MAP, headers=headers, timeout=10)
+            assert r.status_code == 401 and r.json()["detail"], r.text
+            r = httpx.post(f"{url}/api/remap", json={}, headers=headers, timeout=10)
+            assert r.status_code == 401
+        assert httpx.get(f"{url}/api/maps", timeout=10).json() == []  # nothing stored
+        assert httpx.get(f"{url}/api/status", timeout=10).status_code == 200  # reads are open
+        r = httpx.put(f"{url}/api/map", json=MAP, headers=good, timeout=10)
+        assert r.status_code == 200 and r.json()["version"] == 1
+
+
+def test_uploads_past_the_limit_get_413_and_store_nothing(tmp_path):
+    with _topside(tmp_path / "data", "--no-zenoh", "--max-upload-bytes", "2000") as url:
+        big = {**MAP, "metadata": {"pad": "x" * 5000}}
+        r = httpx.put(f"{url}/api/map", json=big, timeout=10)
+        assert r.status_code == 413 and r.json()["detail"]
+        chunks = (b"x" * 1000 for _ in range(50))  # no Content-Length: checked while reading
+        r = httpx.put(f"{url}/api/map", content=chunks, timeout=10)
+        assert r.status_code == 413
+        assert httpx.get(f"{url}/api/maps", timeout=10).json() == []
+        assert httpx.put(f"{url}/api/map", json=MAP, timeout=10).status_code == 200
+
+
+def test_cors_is_closed_unless_an_origin_is_configured(tmp_path):
+    preflight = {"Access-Control-Request-Method": "PUT"}
+    with _topside(tmp_path / "closed", "--no-zenoh") as url:
+        r = httpx.options(
+            f"{url}/api/map", headers={"Origin": "http://evil.example", **preflight}, timeout=10
+        )
+        assert "access-control-allow-origin" not in r.headers
+        r = httpx.get(f"{url}/api/status", headers={"Origin": "http://evil.example"}, timeout=10)
+        assert "access-control-allow-origin" not in r.headers
+    with _topside(tmp_path / "open", "--no-zenoh", "--cors-origin", "http://ok.example") as url:
+        r = httpx.options(
+            f"{url}/api/map", headers={"Origin": "http://ok.example", **preflight}, timeout=10
+        )
+        assert r.headers.get("access-control-allow-origin") == "http://ok.example"
+        r = httpx.options(
+            f"{url}/api/map", headers={"Origin": "http://evil.example", **preflight}, timeout=10
+        )
+        assert r.headers.get("access-control-allow-origin") != "http://evil.example"

@@ -164,6 +164,8 @@ class Store:
         return int(value) if value is not None else None
 
     def get_map(self, version: int) -> StoredMap | None:
+        if not 1 <= version < 2**63:  # outside SQLite's integers: no such version
+            return None
         rows = self._query(
             "SELECT version, created, source, tags, sha256, body FROM maps WHERE version = ?",
             (version,),
