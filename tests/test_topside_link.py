@@ -97,7 +97,8 @@ def test_garbage_and_handler_errors_are_counted_never_raised(link):
         peer.put("status", b'{"fps": -1}')
         peer.put("image", b"PNG")
         wait_for(lambda: lk.stats.garbage == 7, what="7 garbage payloads")
-        assert "pose" in (lk.stats.last_garbage or "") or "image" in lk.stats.last_garbage
+        # keys are delivered independently, so any of the three may come last
+        assert any(key in (lk.stats.last_garbage or "") for key in ("pose", "status", "image"))
         h.boom = True
         peer.put("pose", encode(PoseMsg(stamp=1.0, frame=1, status="dropout", reason="no_tags")))
         wait_for(lambda: lk.stats.handler_errors == 1, what="a handler error")
