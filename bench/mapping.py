@@ -153,10 +153,20 @@ def scaling_rows(sizes: list[int], noise_px: float) -> list[str]:
 
     scene = get_scene("tank_large")
     out = [
-        "Batch time, tank_large (30 tags), synthetic detections; build_map wall time, one process",
+        "Batch time, tank_large (30 tags), synthetic detections; build_map wall time by stage "
+        "and its CPU time (one process, one thread; wall time includes other load)",
         _row(
             "frames / factors",
-            ["keyframes", "measures", "ingest s", "init s", "solve s", "total s"],
+            [
+                "keyframes",
+                "measures",
+                "mean mm",
+                "ingest s",
+                "init s",
+                "solve s",
+                "total s",
+                "cpu s",
+            ],
         ),
     ]
     for n in sizes:
@@ -164,7 +174,9 @@ def scaling_rows(sizes: list[int], noise_px: float) -> list[str]:
             scene.camera, scene.tag_map, scene.trajectory(n, seed=0), noise_px, seed=2
         )
         for factors in ("corners", "pose"):
+            cpu0 = time.process_time()
             result = build_map(data, scene.camera, MappingConfig(factors=factors))
+            cpu = time.process_time() - cpu0
             r = result.report
             t = r["timings"]
             acc = map_error(result.tag_map, scene.tag_map)
@@ -179,6 +191,7 @@ def scaling_rows(sizes: list[int], noise_px: float) -> list[str]:
                         f"{t['initialize_s']:.2f}",
                         f"{t['optimize_s'] + t['marginals_s']:.2f}",
                         f"{t['total_s']:.2f}",
+                        f"{cpu:.2f}",
                     ],
                 )
             )

@@ -77,6 +77,8 @@ RANGE_MODE_TRANSLATION_SIGMA = 1e3
 MAX_VOTING_VIEWS = 40
 # A frame showing a tag with fewer keyframe views than this is a keyframe.
 KEYFRAME_NEW_TAG_VIEWS = 3
+# The Mapper places a new tag once this many keyframes saw it (they vote on its twin).
+MAPPER_VIEWS_TO_PLACE = 4
 # iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
 # incremental map within half a millimetre of the batch one.
 ISAM2_RELINEARIZE_THRESHOLD = 0.002
@@ -89,8 +91,8 @@ ISAM2_SETTLE_UPDATES = 2
 MIN_VARIANCE_DOF = 20
 # Initialization: a placed tag reprojecting worse than this is not used to refine a
 # camera, and costs at most the cap when the IPPE twins compete.
-LOCALIZE_INLIER_PX = 5.0
-LOCALIZE_CAP_PX = 20.0
+LOCALIZE_INLIER_PX = 20.0
+LOCALIZE_CAP_PX = 50.0
 
 
 @dataclass(frozen=True)
@@ -560,11 +562,12 @@ def _choose_tag_pose(
 ) -> np.ndarray | None:
     """map_T_tag of a new tag from its views in placed cameras: each view offers its
     two IPPE twins; the candidate most views agree with (within 10 degrees) wins,
-    unambiguous views counting double. With ``need_support``, a tag seen in one
-    ambiguous view only is left for later (None)."""
+    unambiguous views counting double. With ``need_support``, a tag with fewer
+    than MAPPER_VIEWS_TO_PLACE views is left for later (None): nearby views share
+    a wrong twin, so the vote needs several."""
     if not views:
         return None
-    if need_support and len(views) == 1 and views[0][1].ambiguity > max_ambiguity:
+    if need_support and len(views) < MAPPER_VIEWS_TO_PLACE:
         return None
     # the clearest views vote: least ambiguous first, then the largest in the image
     views = sorted(views, key=lambda v: (v[1].ambiguity > max_ambiguity, -v[1].side_px))
@@ -1066,9 +1069,11 @@ class Mapper:
     """Incremental mapping with iSAM2: feed frames, read the current map any time.
 
     Keyframes follow the same rules as :func:`build_map`. A keyframe enters the
-    graph once one of its tags is placed; until then it waits (the first keyframe
-    that sees the anchor starts the map). A new tag seen in one ambiguous view
-    only waits for a second view before it is placed. Not thread-safe.
+    graph once two of its tags are placed, or one seen unambiguously; until then
+    it waits (the first keyframe that sees the anchor starts the map). A new tag
+    waits for MAPPER_VIEWS_TO_PLACE keyframe views before it is placed, so that
+    the views vote on its IPPE twin.
+    Not thread-safe.
     """
 
     def __init__(
@@ -1150,6 +1155,9 @@ class Mapper:
     def _integrate(self, kf: _Keyframe) -> bool:
         if not self._seeded and not self._seed(kf):
             return False
+        known = [d for i, d in kf.tags.items() if i in self._tags]
+        if not (len(known) >= 2 or (known and known[0].ambiguity <= self.config.max_ambiguity)):
+            return False  # one ambiguous placed tag could put the camera on the wrong twin
         map_T_camera = _localize_camera(self.camera, kf, self._tags)
         if map_T_camera is None:
             return False
@@ -1171,7 +1179,7 @@ class Mapper:
         )
         for i, d in kf.tags.items():
             if i in predicted:
-                if fits[i] <= self.config.reject_px:  # else: an outlier, left out
+                if fits[i] <= LOCALIZE_INLIER_PX:  # else: an outlier, left out
                     new.append(_Measurement(kf.index, i, d, _pick_twin(d, predicted[i])))
                 continue
             if self.prior is not None and i in self.prior:  # surveyed: placed where it is
