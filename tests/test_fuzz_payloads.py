@@ -165,8 +165,7 @@ def test_the_valid_examples_decode(model):
 
 @pytest.mark.parametrize(("model", "path"), NUMERIC_CASES)
 def test_non_finite_numbers_are_rejected_in_every_numeric_field(model, path):
-    free_form = (model, path[0]) in FREE_FORM
-    for literal in NON_FINITE if not free_form else ["NaN", "Infinity", "-Infinity"]:
+    for literal in NON_FINITE:
         with pytest.raises(MessageError) as info:
             m.decode(model, _replaced(VALID[model], path, literal))
         _one_line(info.value)
