@@ -212,3 +212,114 @@ def test_the_agent_link_accepts_the_example_config(certs, tmp_path):
     assert json.loads(conf.get_json("mode")) == "client"
     assert json.loads(conf.get_json("connect/endpoints")) == [f"tls/127.0.0.1:{port}"]
     assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "rov"
+
+
+# --- the real agent and topside behind the secured router -------------------------------
+
+ROUTER_SCRIPT = """
+import json, sys, time, zenoh
+conf = zenoh.Config.from_file(sys.argv[1])
+conf.insert_json5("listen/endpoints", json.dumps([sys.argv[2]]))
+with zenoh.open(conf):
+    print("router up", flush=True)
+    while True:
+        time.sleep(1)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(150)
+def test_agent_and_topside_over_tls_with_the_acl(certs, tmp_path, sim_dataset):
+    """The processes run with the docs' configs as written (relative certificate
+    and dictionary paths resolved in their working folder): telemetry flows, the
+    topside's map reaches the agent, a map forged with the vehicle's credentials
+    never does."""
+    import signal
+    import sys
+    import time
+
+    import httpx
+
+    work = tmp_path / "site"
+    (work / "certs").mkdir(parents=True)
+    for name in ("ca.pem", "router.key", "router.pem"):
+        shutil.copy(certs[name], work / "certs" / name)
+    shutil.copy(DOCS / "credentials.txt", work / "credentials.txt")
+    dataset = sim_dataset("tank_corner", 12, seed=3)
+    looped = work / "ds"
+    shutil.copytree(dataset, looped)
+    names = [ln.split(",")[1] for ln in (dataset / "frames.csv").read_text().splitlines()[1:]]
+    rows = ["timestamp,image"] + [f"{0.1 * k:.1f},{names[k % len(names)]}" for k in range(600)]
+    (looped / "frames.csv").write_text("\n".join(rows) + "\n")
+    (looped / "groundtruth.tum").unlink(missing_ok=True)
+
+    port, http = _free_port(), _free_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    py = [sys.executable, "-m"]
+    cmds = {
+        "router": [sys.executable, "-c", ROUTER_SCRIPT, str(DOCS / "router.json5"), endpoint],
+        "topside": [*py, "topside.server", "--zenoh-config", str(DOCS / "topside.json5"),
+                    "--connect", endpoint, "--no-viewer", "--port", str(http),
+                    "--data", str(work / "data")],
+        "agent": [*py, "onboard.agent", "--zenoh-config", str(DOCS / "agent.json5"),
+                  "--connect", endpoint, "--source", str(looped), "--realtime",
+                  "--state-dir", str(work / "agent-state"), "--status-rate", "5"],
+    }  # fmt: skip
+    procs: dict[str, subprocess.Popen] = {}
+    url = f"http://127.0.0.1:{http}"
+
+    def wait(predicate, timeout, what):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for name, p in procs.items():
+                assert p.poll() is None, f"{name}: {(work / f'{name}.log').read_text()[-2000:]}"
+            try:
+                if predicate():
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def counters() -> dict:
+        rov = httpx.get(f"{url}/api/status", timeout=5).json()["vehicles"].get("rov") or {}
+        return (rov.get("status") or {}).get("counters", {})
+
+    try:
+        for name, cmd in cmds.items():
+            with (work / f"{name}.log").open("w") as log:
+                procs[name] = subprocess.Popen(cmd, cwd=work, stdout=log, stderr=subprocess.STDOUT)
+            if name == "router":
+                wait(lambda: "router up" in (work / "router.log").read_text(), 20, "router")
+            if name == "topside":
+                wait(lambda: httpx.get(f"{url}/api/health", timeout=1).is_success, 30, "health")
+        wait(lambda: counters().get("frames", 0) >= 5, 60, "telemetry through the router")
+
+        good = json.loads((dataset / "map_gt.json").read_text())
+        assert httpx.put(f"{url}/api/map", json=good, timeout=10).status_code == 200
+        wait(lambda: counters().get("maps_accepted", 0) >= 1, 20, "the topside's map")
+        accepted = counters()["maps_accepted"]
+
+        forged = {**good, "tags": good["tags"][:1]}
+        conf = _client_config("agent", port, certs)  # the vehicle's credentials
+        with zenoh.open(conf) as intruder:
+            for _ in range(5):
+                intruder.put(MAP_KEY, json.dumps(forged).encode())
+                time.sleep(0.2)
+        time.sleep(1.0)
+        c = counters()
+        assert c["maps_accepted"] == accepted and c.get("maps_rejected", 0) == 0, c
+        assert c["frames"] > 5 and c.get("fixes", 0) > 0
+        # ...while the topside's next map still gets through.
+        assert httpx.put(f"{url}/api/map", json=good, timeout=10).status_code == 200
+        wait(lambda: counters().get("maps_accepted", 0) > accepted, 20, "the next map")
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs.values():
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
