@@ -22,7 +22,6 @@ Vector3 = list[float]
 Quaternion = list[float]
 
 
-
 class Message(BaseModel):
     """Base: extra fields are kept (the contract only ever adds fields); numbers
     must be finite."""
