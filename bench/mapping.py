@@ -206,8 +206,11 @@ def isam_rows(frames: int, noise_px: float) -> list[str]:
         scene.camera, scene.tag_map, scene.trajectory(frames, seed=0), noise_px, seed=3
     )
     out = [
-        f"iSAM2 Mapper, tank_large, {frames} frames: per keyframe update",
-        _row("factors", ["updates", "p50 ms", "p95 ms", "max ms", "mean mm", "frame ms"]),
+        f"iSAM2 Mapper, tank_large, {frames} frames: per keyframe update, wall and CPU ms",
+        _row(
+            "factors",
+            ["updates", "p50 ms", "p95 ms", "max ms", "cpu p50", "cpu p95", "mean mm", "frame ms"],
+        ),
     ]
     for factors in ("corners", "pose"):
         mapper = Mapper(scene.camera, MappingConfig(factors=factors))
@@ -216,6 +219,7 @@ def isam_rows(frames: int, noise_px: float) -> list[str]:
             mapper.add_frame(stamp, tags)
         per_frame = (time.perf_counter() - t0) / len(data)
         times = 1000 * np.array(mapper.update_times)
+        cpu = 1000 * np.array(mapper.update_cpu_times)
         acc = map_error(mapper.current_map(), scene.tag_map)
         out.append(
             _row(
@@ -225,6 +229,8 @@ def isam_rows(frames: int, noise_px: float) -> list[str]:
                     f"{np.percentile(times, 50):.2f}",
                     f"{np.percentile(times, 95):.2f}",
                     f"{times.max():.2f}",
+                    f"{np.percentile(cpu, 50):.2f}",
+                    f"{np.percentile(cpu, 95):.2f}",
                     f"{1000 * acc.position_mean:.2f}",
                     f"{1000 * per_frame:.2f}",
                 ],

@@ -558,13 +558,18 @@ def _rotation_angles(a_R: np.ndarray, b_R: np.ndarray) -> np.ndarray:
 
 
 def _choose_tag_pose(
-    views: list[tuple[np.ndarray, TagDetection]], max_ambiguity: float, need_support: bool
+    views: list[tuple[np.ndarray, TagDetection]],
+    max_ambiguity: float,
+    need_support: bool,
+    placed: dict[int, np.ndarray] | None = None,
 ) -> np.ndarray | None:
     """map_T_tag of a new tag from its views in placed cameras: each view offers its
     two IPPE twins; the candidate most views agree with (within 10 degrees) wins,
-    unambiguous views counting double. With ``need_support``, a tag with fewer
-    than MAPPER_VIEWS_TO_PLACE views is left for later (None): nearby views share
-    a wrong twin, so the vote needs several."""
+    unambiguous views counting double. A candidate where a ``placed`` tag already
+    is (within half the tag's size) is a misread of that tag and gets no vote.
+    With ``need_support``, a tag with fewer than MAPPER_VIEWS_TO_PLACE views, or
+    whose best candidate no two views agree on, is left for later (None): nearby
+    views share a wrong twin, so the vote needs several."""
     if not views:
         return None
     if need_support and len(views) < MAPPER_VIEWS_TO_PLACE:
@@ -596,7 +601,16 @@ def _choose_tag_pose(
         supported[:, n] = close[:, view_of_arr == n].any(axis=1)
     view_weight = np.array([1.0 if d.ambiguity > max_ambiguity else 2.0 for _, d in views])
     score = supported.astype(float) @ view_weight - 0.1 * np.array(twin)
-    return poses[int(np.argmax(score))]
+    if placed:
+        centres = np.stack([T[:3, 3] for T in placed.values()])
+        gap = np.linalg.norm(t[:, None] - centres[None], axis=2).min(axis=1)
+        score[gap < 0.5 * views[0][1].size] = -np.inf
+        if not np.isfinite(score).any():
+            return None
+    best = int(np.argmax(score))
+    if need_support and supported[best].sum() < 2:  # no two views agree yet
+        return None
+    return poses[best]
 
 
 def _initialize(
@@ -638,7 +652,7 @@ def _initialize(
                 if i not in placed:
                     views.setdefault(i, []).append((map_T_camera, d))
         for tag_id in list(views):
-            map_T_tag = _choose_tag_pose(views.pop(tag_id), config.max_ambiguity, False)
+            map_T_tag = _choose_tag_pose(views.pop(tag_id), config.max_ambiguity, False, placed)
             if map_T_tag is not None:
                 placed[tag_id] = map_T_tag
                 candidates.update(k for k in tag_keyframes[tag_id] if k not in cameras)
@@ -1103,6 +1117,8 @@ class Mapper:
         self._anchor: int | None = None
         self._seeded = False
         self._update_s: list[float] = []
+        self._update_cpu_s: list[float] = []
+        self._rejected: list[dict[str, Any]] = []
 
     def add_frame(self, stamp: float, tags: list[TagDetection]) -> None:
         """Take one frame's detections (any frame: non-keyframes are only counted)."""
@@ -1179,8 +1195,12 @@ class Mapper:
         )
         for i, d in kf.tags.items():
             if i in predicted:
-                if fits[i] <= LOCALIZE_INLIER_PX:  # else: an outlier, left out
+                if fits[i] <= LOCALIZE_INLIER_PX:
                     new.append(_Measurement(kf.index, i, d, _pick_twin(d, predicted[i])))
+                else:  # a misread or moved tag: left out
+                    self._rejected.append(
+                        {"stamp": kf.stamp, "tag": i, "reprojection_px": _finite(fits[i])}
+                    )
                 continue
             if self.prior is not None and i in self.prior:  # surveyed: placed where it is
                 map_T_tag = self.prior[i].map_T_tag
@@ -1192,7 +1212,7 @@ class Mapper:
                 continue
             held = [*self._held.get(i, []), (kf.index, d)]
             views = [(self._cameras[k], det) for k, det in held]
-            map_T_tag = _choose_tag_pose(views, self.config.max_ambiguity, need_support=True)
+            map_T_tag = _choose_tag_pose(views, self.config.max_ambiguity, True, self._tags)
             if map_T_tag is None:
                 self._held[i] = held
                 continue
@@ -1200,9 +1220,19 @@ class Mapper:
             self._tags[i] = map_T_tag
             values.insert(self._builder.tag_values(i, d.size, map_T_tag))
             graph.push_back(self._builder.tag_factors(i, d.size, values))
-            for k, det in held:
-                twin = _pick_twin(det, invert(self._cameras[k]) @ map_T_tag)
-                new.append(_Measurement(k, i, det, twin))
+            predicted_held = [invert(self._cameras[k]) @ map_T_tag for k, _ in held]
+            fits_held = _reprojection_rms(self.camera, predicted_held, [det for _, det in held])
+            for (k, det), T, fit in zip(held, predicted_held, fits_held, strict=True):
+                if fit <= LOCALIZE_INLIER_PX:
+                    new.append(_Measurement(k, i, det, _pick_twin(det, T)))
+                else:  # outvoted: a misread
+                    self._rejected.append(
+                        {
+                            "stamp": self._keyframes[k].stamp,
+                            "tag": i,
+                            "reprojection_px": _finite(fit),
+                        }
+                    )
         self._builder.prepare(new)
         for m in new:
             for factor in self._builder.measurement_factors(m):
@@ -1212,17 +1242,23 @@ class Mapper:
         return True
 
     def _update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             self._isam.update(graph, values)
         except RuntimeError as exc:
             raise MappingError(f"iSAM2 update failed: {_first_line(exc)}") from None
         self._update_s.append(time.perf_counter() - t0)
+        self._update_cpu_s.append(time.process_time() - c0)
 
     @property
     def update_times(self) -> list[float]:
-        """Seconds per iSAM2 update, in order."""
+        """Wall-clock seconds per iSAM2 update, in order."""
         return list(self._update_s)
+
+    @property
+    def update_cpu_times(self) -> list[float]:
+        """CPU seconds of this process per iSAM2 update, in order (free of other load)."""
+        return list(self._update_cpu_s)
 
     def _estimate(self) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
         if self._seeded:
@@ -1277,7 +1313,7 @@ class Mapper:
             anchor=self._anchor,
             waiting_keyframes=len(self._waiting),
             held_tags=sorted(self._held),
-            rejected=[],
+            rejected=list(self._rejected),
             timings={
                 "updates": len(self._update_s),
                 "update_p50_s": float(np.percentile(times, 50)),

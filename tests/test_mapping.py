@@ -291,6 +291,33 @@ def test_outliers_are_rejected(corner_frames):
     assert len(result.report["rejected"]) >= corrupted
 
 
+def test_mapper_rejects_misreads(corner_frames):
+    """Misreads as random ids. (The incremental Mapper has no hindsight: a misread
+    repeated at the same place in a tag's first views would win its vote.)"""
+    truth = corner_scene()
+    rng = np.random.default_rng(5)
+    frames = []
+    corrupted = 0
+    for k, (stamp, tags) in enumerate(corner_frames):
+        if k % 10 == 5 and len(tags) >= 3:
+            wrong = int(rng.choice(sorted(set(truth.ids) - {d.id for d in tags})))
+            d = tags[-1]
+            misread = TagDetection(
+                wrong, d.corners, d.size, d.camera_T_tag, d.camera_T_tag_alt,
+                d.reprojection_error, d.reprojection_error_alt, d.side_px,
+            )  # fmt: skip
+            tags = [*tags[:-1], misread]
+            corrupted += 1
+        frames.append((stamp, tags))
+    mapper = Mapper(CAMERA, MappingConfig(keyframe_pixels=0.0))
+    for stamp, tags in frames:
+        mapper.add_frame(stamp, tags)
+    acc = map_error(mapper.current_map(), truth)
+    assert acc.missing == []
+    assert acc.position_max < 0.01, acc.position_errors
+    assert len(mapper.report()["rejected"]) >= corrupted // 2
+
+
 def test_anchor_and_prior(corner_frames, tmp_path):
     truth = corner_scene()
     anchored = build_map(corner_frames, CAMERA, MappingConfig(anchor=5))
