@@ -376,7 +376,7 @@ MAP_DEFAULTS = {
     "robust_k": 3.0,
     "corner_sigma_px": 0.5,
     "reject_px": 3.0,
-    "keyframe_pixels": 20.0,
+    "keyframe_pixels": 8.0,
 }
 
 

@@ -104,7 +104,7 @@ class MappingConfig:
     whitened units. A frame becomes a keyframe when it sees two tags or more and
     either a tag with fewer than three keyframe views so far, or the tags it shares
     with the last keyframe moved more than ``keyframe_pixels`` in the image (mean
-    corner displacement; 20 px is 5 cm at 2 m, or 1.5 degrees, with f = 760 px).
+    corner displacement; 8 px is 2 cm at 2 m, or 0.6 degrees, with f = 760 px).
     A single-tag pose whose reprojection-error ratio (chosen / twin) exceeds
     ``max_ambiguity`` is ambiguous. The tag covariances are the marginals scaled
     by the a-posteriori variance factor (the corner noise the residuals show over
@@ -119,7 +119,7 @@ class MappingConfig:
     robust: str = "huber"
     robust_k: float = 3.0
     corner_sigma_px: float = 0.5
-    keyframe_pixels: float = 20.0
+    keyframe_pixels: float = 8.0
     max_ambiguity: float = 0.6
     reject_px: float = 3.0
     max_iterations: int = 100
