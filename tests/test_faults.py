@@ -223,7 +223,7 @@ def test_sigkill_during_map_uploads_keeps_every_stored_version(procs, tmp_path):
         assert _same_map(after[version], sent[seed]), version
     for version in set(after) - set(acked):  # committed but not acknowledged: whole
         assert any(_same_map(after[version], body) for body in sent.values()), version
-    assert ts.get("/api/map") == after[versions[-1]] or ts.get("/api/map") in after.values()
+    assert ts.get("/api/map") in after.values()  # the current map is a stored version
     check, fk = integrity(ts.data / "topside.sqlite")
     assert check == "ok" and fk == []
     r = httpx.put(f"{ts.url}/api/map", json=map_body(5, 7), timeout=10)
