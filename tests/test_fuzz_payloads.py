@@ -11,14 +11,23 @@ over real loopback Zenoh) is at the end of the file.
 from __future__ import annotations
 
 import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
 
+import httpx
 import pytest
+import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
 from tagdock import messages as m
-from tagdock.errors import MessageError
+from tagdock.errors import MapError, MessageError
+from tagdock.tagmap import loads_map
 
 TRANSFORM = {"position": [0.1, -0.2, 1.3], "quaternion_xyzw": [0.0, 0.0, 0.6, 0.8]}
 OBSERVATION = {
@@ -278,9 +287,6 @@ def test_deeply_nested_json_is_a_message_error(model, payload):
 
 @pytest.mark.parametrize("payload", DEEP, ids=["arrays", "objects"])
 def test_a_deeply_nested_map_payload_is_a_map_error(payload):
-    from tagdock.errors import MapError
-    from tagdock.tagmap import loads_map
-
     with pytest.raises(MapError):
         loads_map(payload)
 
@@ -308,8 +314,6 @@ TOPSIDE_KINDS = ("detections", "pose", "status", "image")
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -319,10 +323,6 @@ class _Stack:
     """A topside process and an agent process (live sim source) on loopback Zenoh."""
 
     def __init__(self, tmp, extra_agent_args=()):
-        import subprocess
-        import sys
-        from pathlib import Path
-
         root = Path(__file__).resolve().parents[1]
         self.z_topside = f"tcp/127.0.0.1:{_free_port()}"
         self.z_agent = f"tcp/127.0.0.1:{_free_port()}"
@@ -353,8 +353,6 @@ class _Stack:
                 self.wait(lambda: self.get("/api/health") is not None, 30, "topside health")
 
     def get(self, path):
-        import httpx
-
         try:
             r = httpx.get(self.url + path, timeout=2)
         except httpx.HTTPError:
@@ -372,8 +370,6 @@ class _Stack:
         return self.procs[name].poll() is None
 
     def wait(self, predicate, timeout, what):
-        import time
-
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             for name, proc in self.procs.items():
@@ -384,9 +380,6 @@ class _Stack:
         raise AssertionError(f"timed out waiting for {what}")
 
     def close(self):
-        import signal
-        import subprocess
-
         for proc in self.procs.values():
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
@@ -409,8 +402,6 @@ def stack(tmp_path):
 
 
 def _attacker(stack):
-    import zenoh
-
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("connect/endpoints", json.dumps([stack.z_topside, stack.z_agent]))
@@ -423,8 +414,6 @@ def _attacker(stack):
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_garbage_on_every_subscribed_key_is_counted_and_survived(stack):
-    import time
-
     before = stack.status()["link"]
     agent_before = stack.agent_counters()
     session = _attacker(stack)

@@ -12,11 +12,15 @@ import contextlib
 import json
 import queue
 import shutil
+import signal
 import socket
 import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 import zenoh
 
@@ -234,12 +238,6 @@ def test_agent_and_topside_over_tls_with_the_acl(certs, tmp_path, sim_dataset):
     and dictionary paths resolved in their working folder): telemetry flows, the
     topside's map reaches the agent, a map forged with the vehicle's credentials
     never does."""
-    import signal
-    import sys
-    import time
-
-    import httpx
-
     work = tmp_path / "site"
     (work / "certs").mkdir(parents=True)
     for name in ("ca.pem", "router.key", "router.pem"):
