@@ -202,6 +202,14 @@ def test_plain_tcp_to_the_tls_endpoint_is_refused(net):
     n.session("topside")  # the same port over TLS works
 
 
+def test_the_router_refuses_to_listen_on_plain_tcp(certs):
+    """protocols: ["tls"] in router.json5: a tcp/ endpoint added by mistake is an error."""
+    conf = _router_config(_free_port(), certs)
+    _set(conf, "listen/endpoints", [f"tcp/127.0.0.1:{_free_port()}"])
+    with pytest.raises(zenoh.ZError, match="(?i)protocol"):
+        zenoh.open(conf)
+
+
 def test_a_client_that_does_not_trust_the_router_certificate_is_refused(net):
     n = net()
     with pytest.raises(zenoh.ZError):
