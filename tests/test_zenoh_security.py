@@ -206,7 +206,7 @@ def test_the_router_refuses_to_listen_on_plain_tcp(certs):
     """protocols: ["tls"] in router.json5: a tcp/ endpoint added by mistake is an error."""
     conf = _router_config(_free_port(), certs)
     _set(conf, "listen/endpoints", [f"tcp/127.0.0.1:{_free_port()}"])
-    with pytest.raises(zenoh.ZError, match="(?i)protocol"):
+    with pytest.raises(zenoh.ZError, match=r"(?i)protocol"):
         zenoh.open(conf)
 
 
