@@ -82,9 +82,10 @@ MAPPER_VIEWS_TO_PLACE = 4
 # iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
 # incremental map within half a millimetre of the batch one.
 ISAM2_RELINEARIZE_THRESHOLD = 0.002
-# ... checked every this many updates (GTSAM's default); current_map() relinearizes
+# ... checked every this many updates (a relinearization is the slow update: about
+# one in 25, so p95 stays low); current_map() relinearizes
 # before it reads the estimate, so the map it returns is converged.
-ISAM2_RELINEARIZE_SKIP = 10
+ISAM2_RELINEARIZE_SKIP = 25
 ISAM2_SETTLE_UPDATES = 2
 # Marginal covariances are scaled by the a-posteriori variance factor when the
 # graph has at least this many degrees of freedom.
