@@ -167,11 +167,13 @@ class DetectorConfig:
 
     def constant(self, decimate: float) -> float:
         """cv2.aruco's adaptiveThreshConstant used at a decimation: by default 7
-        (cv2.aruco's), 9 from 2x on, where area averaging has halved the noise
-        (fewer noise quads, same recall on the simulated tanks)."""
+        (cv2.aruco's), 11 from 2x on, where area averaging has halved the noise:
+        far fewer noise contours (cv2.aruco's time grows with their number:
+        11 instead of 9 saves about 0.8 ms of 7 at 1280 x 720), same or better
+        recall on the three simulated scenes at 1280 x 720 and 1920 x 1080."""
         if self.threshold_constant is not None:
             return float(self.threshold_constant)
-        return 9.0 if decimate >= 2.0 else 7.0
+        return 11.0 if decimate >= 2.0 else 7.0
 
     def decimation(self, width: int, height: int) -> float:
         """The decimation used for a ``width`` x ``height`` image."""
@@ -201,14 +203,14 @@ class TagDetection:
 
     @property
     def range(self) -> float:
-        return float(np.linalg.norm(self.camera_T_tag[:3, 3]))
+        x, y, z = self.camera_T_tag[:3, 3].tolist()
+        return math.sqrt(x * x + y * y + z * z)
 
     @property
     def off_axis_deg(self) -> float:
         """Angle between the tag's normal and the ray from the camera to it."""
-        t = self.camera_T_tag[:3, 3]
-        normal = self.camera_T_tag[:3, 2]
-        cos = float(-normal @ t / max(np.linalg.norm(t), 1e-12))
+        (_, _, nx, x), (_, _, ny, y), (_, _, nz, z) = self.camera_T_tag[:3].tolist()
+        cos = -(nx * x + ny * y + nz * z) / max(math.sqrt(x * x + y * y + z * z), 1e-12)
         return math.degrees(math.acos(max(-1.0, min(1.0, cos))))
 
     @property
@@ -242,13 +244,13 @@ def _ippe(
     n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE_SQUARE)
     if n == 0:
         raise DetectionError("IPPE found no pose for a tag")
-    errors = np.asarray(errs, dtype=np.float64).reshape(-1)
+    errors = np.asarray(errs, dtype=np.float64).reshape(-1).tolist()
     a, b = (0, 1) if n > 1 and errors[0] <= errors[1] else ((1, 0) if n > 1 else (0, 0))
     return (
         _transform(rvecs[a], tvecs[a]),
         _transform(rvecs[b], tvecs[b]),
-        float(errors[a]),
-        float(errors[b]),
+        errors[a],
+        errors[b],
     )
 
 
@@ -370,13 +372,17 @@ class Detector:
             for i, r in zip(second, rotation, strict=True):
                 quads[i] = np.roll(quads[i], r - 2, axis=0)
         tags: list[TagDetection] = []
-        for tag_id, corners, good in zip(ids, quads, ok, strict=True):
+        d = quads - quads[:, _PREV]
+        sides = np.hypot(d[..., 0], d[..., 1]).mean(axis=1).tolist()
+        for tag_id, corners, good, side in zip(
+            ids.tolist(), quads, ok.tolist(), sides, strict=True
+        ):
             if tag_id < 0:
                 continue
             if not good:
                 rejected["edge_fit"] = rejected.get("edge_fit", 0) + 1
                 continue
-            detection = self._measure(int(tag_id), corners)
+            detection = self._measure(tag_id, corners, side)
             gate = "pose" if detection is None else self._gate(detection)
             if gate:
                 rejected[gate] = rejected.get(gate, 0) + 1
@@ -452,7 +458,7 @@ class Detector:
             scales = np.concatenate([scales, more_scale])
         return ids, quads, scales
 
-    def _measure(self, tag_id: int, corners: np.ndarray) -> TagDetection | None:
+    def _measure(self, tag_id: int, corners: np.ndarray, side: float) -> TagDetection | None:
         size = self.spec.size_of(tag_id)
         obj = self._objects.get(size)
         if obj is None:
@@ -461,10 +467,8 @@ class Detector:
             best, alt, err, err_alt = _ippe(corners, obj, self._K, self._dist, self.camera.model)
         except (DetectionError, cv2.error):
             return None
-        if not (np.all(np.isfinite(best)) and math.isfinite(err)):
+        if not (math.isfinite(err) and math.isfinite(best.sum())):
             return None
-        d = corners - corners[_PREV]
-        side = float(np.mean(np.hypot(d[:, 0], d[:, 1])))
         return TagDetection(tag_id, corners, size, best, alt, err, err_alt, side)
 
     def _gate(self, d: TagDetection) -> str | None:
@@ -646,6 +650,7 @@ class LensTable:
         gx, gy = np.meshgrid(np.arange(nx) * step, np.arange(ny) * step)
         grid = np.stack([gx.ravel(), gy.ravel()], axis=1).astype(np.float64)
         self._table = camera.undistort_pixels(grid).reshape(ny, nx, 2)
+        self._flat = (self._table[..., 0].ravel(), self._table[..., 1].ravel())
         d = np.zeros(8)
         d[: len(camera.distortion)] = camera.distortion
         self._coefficients = d
@@ -653,16 +658,21 @@ class LensTable:
     def undistort(self, pixels: np.ndarray) -> np.ndarray:
         """Normalized coordinates (N, 2) of pixels (N, 2) (bilinear in float64:
         cv2.remap would quantize the position to 1/32 of a table cell)."""
-        p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2) / self.step
+        p = np.asarray(pixels, dtype=np.float64).reshape(-1, 2) * (1.0 / self.step)
         ny, nx = self._table.shape[:2]
         x = np.clip(p[:, 0], 0.0, nx - 1.000001)
         y = np.clip(p[:, 1], 0.0, ny - 1.000001)
         ix, iy = x.astype(np.intp), y.astype(np.intp)
-        fx, fy = (x - ix)[:, None], (y - iy)[:, None]
-        t = self._table
-        top = t[iy, ix] * (1 - fx) + t[iy, ix + 1] * fx
-        bottom = t[iy + 1, ix] * (1 - fx) + t[iy + 1, ix + 1] * fx
-        return top * (1 - fy) + bottom * fy
+        fx, fy = x - ix, y - iy
+        i = iy * nx + ix  # flat index of the cell's top-left node
+        out = np.empty((len(i), 2))
+        for axis, t in enumerate(self._flat):  # 1-D gathers: much faster than 2-D ones
+            t00, t01 = t[i], t[i + 1]
+            top = t00 + (t01 - t00) * fx
+            t10, t11 = t[i + nx], t[i + nx + 1]
+            bottom = t10 + (t11 - t10) * fx
+            out[:, axis] = top + (bottom - top) * fy
+        return out
 
     def distort(self, normalized: np.ndarray) -> np.ndarray:
         """Pixels (..., 2) of normalized coordinates (..., 2)."""
