@@ -377,6 +377,9 @@ MAP_DEFAULTS = {
     "corner_sigma_px": 0.5,
     "reject_px": 3.0,
     "keyframe_pixels": 8.0,
+    "attitude_sigma_deg": None,
+    "depth_sigma_m": None,
+    "vehicle_max_dt": 0.05,
 }
 
 
@@ -453,6 +456,50 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
         "(default: %(default)s)",
     )
     p.add_argument(
+        "--attitude-prior",
+        type=float,
+        default=c.attitude_sigma_deg,
+        metavar="DEG",
+        help="a recording's autopilot roll/pitch (MAVLink ATTITUDE, NED) as a prior on each "
+        "keyframe's tilt, 1 sigma in degrees (compass yaw is not used); the map is then "
+        "gravity-aligned (z up, origin at the anchor's centre) instead of the anchor's frame "
+        "(default: off)",
+    )
+    p.add_argument(
+        "--depth-prior",
+        type=float,
+        default=c.depth_sigma_m,
+        metavar="M",
+        help="a recording's depth samples as a prior on each keyframe camera's height, "
+        "1 sigma in metres; needs the attitude samples too, for the gravity alignment "
+        "(default: off)",
+    )
+    p.add_argument(
+        "--camera-position",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        help="for the priors: the camera's position in the vehicle body frame (FRD, m), as "
+        "the agent's --camera-position; default: the recording's metadata, else 0 0 0",
+    )
+    p.add_argument(
+        "--camera-rpy-deg",
+        type=float,
+        nargs=3,
+        metavar=("ROLL", "PITCH", "YAW"),
+        help="for the priors: the camera's mount angles in the body frame (0 0 0 looks "
+        "forward, 0 -90 0 down), as the agent's --camera-rpy-deg; default: the recording's "
+        "metadata, else 0 0 0. A wrong mount is detected and refused",
+    )
+    p.add_argument(
+        "--prior-max-dt",
+        type=float,
+        default=c.vehicle_max_dt,
+        metavar="S",
+        help="an attitude/depth sample counts for a frame within this many seconds of its "
+        "stamp (default: %(default)s)",
+    )
+    p.add_argument(
         "--no-covariance", action="store_true", help="skip the marginals (no covariances)"
     )
     p.add_argument(
@@ -468,7 +515,13 @@ def _run_map(args: argparse.Namespace) -> int:
 
     from tagdock.dataset import open_dataset
     from tagdock.errors import MappingError
-    from tagdock.mapping import MappingConfig, build_map, dataset_frames
+    from tagdock.mapping import (
+        MappingConfig,
+        VehicleSamples,
+        build_map,
+        dataset_frames,
+        make_body_T_camera,
+    )
     from tagdock.tagmap import load_map, save_map, write_text_atomic
 
     dataset = open_dataset(args.dataset)
@@ -483,7 +536,18 @@ def _run_map(args: argparse.Namespace) -> int:
         keyframe_pixels=args.keyframe_pixels,
         family=dataset.spec.family,
         covariances=not args.no_covariance,
+        attitude_sigma_deg=args.attitude_prior,
+        depth_sigma_m=args.depth_prior,
+        vehicle_max_dt=args.prior_max_dt,
     )
+    vehicle = None
+    if config.vehicle_priors:
+        body_T_camera = None
+        if args.camera_position is not None or args.camera_rpy_deg is not None:
+            body_T_camera = make_body_T_camera(
+                args.camera_position or (0.0, 0.0, 0.0), args.camera_rpy_deg or (0.0, 0.0, 0.0)
+            )
+        vehicle = VehicleSamples.from_dataset(dataset, body_T_camera)
     from tqdm import tqdm
 
     bar_format = "{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]"
@@ -495,7 +559,12 @@ def _run_map(args: argparse.Namespace) -> int:
             bar.update(max(0, round(1000 * fraction) - bar.n))
 
         result = build_map(
-            dataset_frames(dataset, detector_config(args)), dataset.camera, config, prior, progress
+            dataset_frames(dataset, detector_config(args)),
+            dataset.camera,
+            config,
+            prior,
+            progress,
+            vehicle,
         )
     r = result.report
     if not r["tags_mapped"]:
@@ -518,6 +587,20 @@ def _run_map(args: argparse.Namespace) -> int:
         _say(f"  groups not connected to the map: {groups}")
     if r.get("covariance_note"):
         _say(f"  {r['covariance_note']}")
+    vp = r.get("vehicle_priors")
+    if vp:
+        att = vp["attitude_residual_rms_deg"]
+        dep = vp["depth_residual_rms_m"]
+        _say(
+            f"  vehicle priors: {vp['attitude_factors']} attitude, {vp['depth_factors']} depth "
+            f"factors (extrinsic: {vp['extrinsic']}); map frame {vp['frame']}"
+            + (
+                f"; tilt residual RMS {att:.3f}°"
+                if att is not None and vp["attitude_factors"]
+                else ""
+            )
+            + (f"; depth residual RMS {1000 * dep:.1f} mm" if dep is not None else "")
+        )
     if dataset.map_gt is not None:
         from tagdock.errors import GeometryError
         from tagdock.evaluate import map_error

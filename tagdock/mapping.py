@@ -39,6 +39,7 @@ the topside's remapping jobs; :class:`Mapper` the incremental (iSAM2) one.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections import Counter
@@ -113,6 +114,12 @@ class MappingConfig:
     noise. After optimizing, measurements reprojecting
     worse than ``reject_px`` (RMS over the four corners) are rejected and the
     graph is solved again without them.
+
+    ``attitude_sigma_deg`` (roll/pitch prior per keyframe, 1 sigma) and
+    ``depth_sigma_m`` (camera depth prior per keyframe) need the vehicle's samples
+    (:class:`VehicleSamples`, given to :func:`build_map`); None turns them off. A
+    sample counts for a keyframe when its stamp is within ``vehicle_max_dt``
+    seconds of the frame's. With either on, the map is gravity-aligned (z up).
     """
 
     factors: str = "corners"
@@ -126,6 +133,9 @@ class MappingConfig:
     max_iterations: int = 100
     family: str = DEFAULT_FAMILY
     covariances: bool = True
+    attitude_sigma_deg: float | None = None
+    depth_sigma_m: float | None = None
+    vehicle_max_dt: float = 0.05
 
     @property
     def min_tags(self) -> int:
@@ -155,6 +165,18 @@ class MappingConfig:
             )
         if self.max_iterations < 1:
             raise MappingError(f"max_iterations must be at least 1, got {self.max_iterations}")
+        optional = {
+            "attitude_sigma_deg": self.attitude_sigma_deg,
+            "depth_sigma_m": self.depth_sigma_m,
+        }
+        for name, value in {**optional, "vehicle_max_dt": self.vehicle_max_dt}.items():
+            if value is not None and not (math.isfinite(value) and value > 0):
+                raise MappingError(f"{name} must be a positive number, got {value!r}")
+
+    @property
+    def vehicle_priors(self) -> bool:
+        """Whether the graph takes attitude and/or depth priors (see VehicleSamples)."""
+        return self.attitude_sigma_deg is not None or self.depth_sigma_m is not None
 
 
 @dataclass(frozen=True)
@@ -769,11 +791,15 @@ def build_map(
     config: MappingConfig = MappingConfig(),
     prior: TagMap | None = None,
     progress: Callable[[float], None] | None = None,
+    vehicle: VehicleSamples | None = None,
 ) -> MappingResult:
     """The tag map of a stream of ``(stamp, detections)`` frames, batch-optimized.
 
     ``prior``: a surveyed map whose tags hold the gauge with their covariances;
     its unobserved tags are kept unchanged in the result. ``progress`` gets 0..1.
+    ``vehicle``: the attitude/depth samples that ``config.attitude_sigma_deg`` /
+    ``config.depth_sigma_m`` use (ignored when both are None); the map is then
+    gravity-aligned (see the vehicle priors section).
     Raises MappingError with a one-line reason when nothing can be mapped.
     """
     t_start = time.perf_counter()
@@ -782,6 +808,10 @@ def build_map(
     t_ingest = time.perf_counter()
     seeds, anchor = _choose_seeds(stats, keyframes, config, prior)
     cameras, placed = _initialize(camera, keyframes, seeds, config)
+    vp = None
+    if config.vehicle_priors:
+        vp = _vehicle_priors(keyframes, cameras, placed, anchor, vehicle, config, prior)
+        seeds = {j: placed[j] for j in seeds}
     t_init = time.perf_counter()
     if progress is not None:
         progress(0.6)
@@ -789,7 +819,9 @@ def build_map(
     builder = _GraphBuilder(camera, config)
     measurements = _measurements(keyframes, cameras, placed)
     rejected: list[dict[str, Any]] = []
-    result, graph, iterations = _solve(builder, measurements, cameras, placed, seeds, prior, config)
+    result, graph, iterations = _solve(
+        builder, measurements, cameras, placed, seeds, prior, config, vp
+    )
     # second pass: re-pick IPPE twins against the optimum and drop outliers
     cam_opt, tag_opt = _poses(result, cameras, placed)
     changed = _repick_twins(measurements, cam_opt, tag_opt)
@@ -809,7 +841,9 @@ def build_map(
                 }
             )
         measurements = kept
-        result, graph, more = _solve(builder, measurements, cam_opt, tag_opt, seeds, prior, config)
+        result, graph, more = _solve(
+            builder, measurements, cam_opt, tag_opt, seeds, prior, config, vp
+        )
         iterations += more
         cam_opt, tag_opt = _poses(result, cameras, placed)
     t_opt = time.perf_counter()
@@ -827,6 +861,7 @@ def build_map(
         iterations=iterations,
         rejected=rejected,
         covariance_note=covariance_note,
+        vehicle_priors=None if vp is None else {**vp.report, **_vehicle_residuals(vp, cam_opt)},
         timings={
             "ingest_s": t_ingest - t_start,
             "initialize_s": t_init - t_ingest,
@@ -874,11 +909,16 @@ def _solve(
     seeds: dict[int, np.ndarray],
     prior: TagMap | None,
     config: MappingConfig,
+    vehicle: _VehiclePriors | None = None,
 ) -> tuple[gtsam.Values, gtsam.NonlinearFactorGraph, int]:
     builder.size_slots = {}
-    graph = _gauge_factors(seeds, prior)
+    graph = _gauge_factors(seeds, prior) if vehicle is None else vehicle.gauge.clone()
     values = gtsam.Values()
     used_cams = {m.keyframe for m in measurements}
+    if vehicle is not None:
+        for k in sorted(used_cams):
+            for factor in vehicle.factors.get(k, []):
+                graph.add(factor)
     used_tags = {m.tag for m in measurements} | set(seeds)
     sizes = {m.tag: m.detection.size for m in measurements}
     for k in sorted(used_cams):
@@ -1077,6 +1117,307 @@ def _position_sigma(cov: np.ndarray | None) -> float | None:
     return _finite(math.sqrt(max(float(np.trace(cov[3:, 3:])), 0.0)))
 
 
+# --- vehicle priors: attitude and depth ------------------------------------------
+#
+# Frames (as onboard/mavlink.py): ``ned`` x north, y east, z down; ``body`` FRD; the
+# autopilot's roll, pitch, yaw are ZYX angles of ``ned_R_body``; ``body_T_camera``
+# the camera extrinsic. The vision-only map frame is an arbitrary gauge (the anchor
+# tag), so "up" in it is unknown and a roll/pitch or depth prior cannot be written
+# in it directly. With vehicle priors on, build_map therefore (1) estimates the up
+# direction in the initialized map from every keyframe that has an attitude
+# sample (``map_R_camera @ camera_R_ned @ (0, 0, -1)``, averaged), refusing when the
+# keyframes disagree (a wrong extrinsic or another clock), (2) rotates the whole
+# initialization about the anchor so that this direction is +z, and (3) holds the
+# anchor loosely where the priors decide: its position (but its height when depth
+# priors set it) and only the yaw of its orientation when attitude priors set the
+# tilt. The map is then gravity-aligned: z up, origin at the anchor's centre, the
+# yaw of the anchor's initial pose; the anchor tag is no longer the identity.
+# Only roll and pitch enter the graph: the compass yaw is left out (magnetically
+# unreliable near a steel tank or dock, and vision holds yaw well).
+# Per keyframe: roll/pitch is ``AttitudeFactorPose3`` (the measured up direction
+# in the camera frame must point along map +z), depth is ``PoseTranslationPrior3D``
+# on the camera position with only z weighted, ``z = z0 - depth`` with z0 (the
+# map origin's depth) estimated from the aligned initialization.
+
+# Camera optical axes (x right, y down, z forward) in a forward-looking FRD mount.
+MOUNT_R_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+# Keyframes whose attitude-derived up direction (in the initialized map) is further
+# than this from the mean (95th percentile) mean a wrong body_T_camera or clock.
+ALIGN_MAX_SPREAD_DEG = 10.0
+# Sigmas of what the vehicle priors leave free (m, rad) and of the anchor's held yaw.
+FREE_SIGMA = 1e2
+HELD_SIGMA = 1e-5
+
+
+def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)``: MAVLink's ZYX attitude as ``ned_R_body``."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def make_body_T_camera(
+    position: Iterable[float] = (0.0, 0.0, 0.0), rpy_deg: Iterable[float] = (0.0, 0.0, 0.0)
+) -> np.ndarray:
+    """``body_T_camera`` from the camera's position (body FRD, m) and mount roll,
+    pitch, yaw (degrees; 0, 0, 0 looks forward), as the agent's settings give it."""
+    roll, pitch, yaw = (math.radians(float(a)) for a in rpy_deg)
+    T = np.eye(4)
+    T[:3, :3] = rotation_from_euler(roll, pitch, yaw) @ MOUNT_R_OPTICAL
+    T[:3, 3] = np.asarray(list(position), dtype=float)
+    return T
+
+
+def _nearest(stamps: np.ndarray, stamp: float, max_dt: float) -> int | None:
+    if len(stamps) == 0:
+        return None
+    i = int(np.searchsorted(stamps, stamp))
+    best = min(
+        (j for j in (i - 1, i) if 0 <= j < len(stamps)), key=lambda j: abs(stamps[j] - stamp)
+    )
+    return best if abs(stamps[best] - stamp) <= max_dt else None
+
+
+@dataclass(frozen=True, eq=False)
+class VehicleSamples:
+    """The autopilot's attitude and depth samples of a recording, and the camera
+    extrinsic that relates them to camera poses.
+
+    ``attitude``: (N, 4) rows ``stamp, roll, pitch, yaw`` (rad, ZYX of ``ned_R_body``);
+    ``depth``: (M, 2) rows ``stamp, depth`` (m, down positive, of the body origin);
+    ``body_T_camera``: 4x4 (see :func:`make_body_T_camera`). Stamps are on the
+    frames' clock. ``extrinsic_source`` says where ``body_T_camera`` came from.
+    """
+
+    attitude: np.ndarray
+    depth: np.ndarray
+    body_T_camera: np.ndarray
+    extrinsic_source: str = "given"
+
+    def __post_init__(self) -> None:
+        att = np.asarray(self.attitude, dtype=float).reshape(-1, 4)
+        dep = np.asarray(self.depth, dtype=float).reshape(-1, 2)
+        T = np.asarray(self.body_T_camera, dtype=float)
+        if T.shape != (4, 4) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6):
+            raise MappingError("body_T_camera must be a 4x4 rigid transform")
+        for name, a in (("attitude", att), ("depth", dep)):
+            if not np.all(np.isfinite(a)):
+                raise MappingError(f"vehicle {name} samples must be finite numbers")
+        object.__setattr__(self, "attitude", att[np.argsort(att[:, 0], kind="stable")])
+        object.__setattr__(self, "depth", dep[np.argsort(dep[:, 0], kind="stable")])
+        object.__setattr__(self, "body_T_camera", T)
+
+    @classmethod
+    def from_dataset(cls, dataset: Any, body_T_camera: np.ndarray | None = None) -> VehicleSamples:
+        """The samples of a recording (``dataset.extra['attitude' | 'depth']``, as
+        :func:`tagdock.recording.open_recording` exposes them). The extrinsic: the
+        one given, else the recording's metadata ``body_T_camera`` (JSON 4x4) or
+        ``camera_position``/``camera_rpy_deg`` (JSON lists, the agent's settings),
+        else the agent's default (a forward-looking camera at the body origin)."""
+        extra = getattr(dataset, "extra", None) or {}
+        path = getattr(dataset, "path", "dataset")
+        try:
+            att = [
+                (float(a["stamp"]), float(a["roll"]), float(a["pitch"]), float(a["yaw"]))
+                for a in extra.get("attitude") or []
+            ]
+            dep = [(float(d["stamp"]), float(d["depth"])) for d in extra.get("depth") or []]
+        except (KeyError, TypeError, ValueError):
+            raise MappingError(f"{path}: an attitude or depth sample lacks a number") from None
+        source = "given"
+        if body_T_camera is None:
+            meta = extra.get("metadata") or {}
+            try:
+                if "body_T_camera" in meta:
+                    body_T_camera = np.array(json.loads(meta["body_T_camera"]), dtype=float)
+                    source = "recording metadata body_T_camera"
+                elif "camera_position" in meta or "camera_rpy_deg" in meta:
+                    body_T_camera = make_body_T_camera(
+                        json.loads(meta.get("camera_position", "[0, 0, 0]")),
+                        json.loads(meta.get("camera_rpy_deg", "[0, 0, 0]")),
+                    )
+                    source = "recording metadata camera_position/camera_rpy_deg"
+            except (TypeError, ValueError):
+                raise MappingError(f"{path}: metadata body_T_camera is not valid JSON") from None
+            if body_T_camera is None:
+                body_T_camera = make_body_T_camera()
+                source = "default (forward-looking camera at the body origin)"
+        return cls(
+            np.array(att).reshape(-1, 4), np.array(dep).reshape(-1, 2), body_T_camera, source
+        )
+
+    def ned_R_camera(self, stamp: float, max_dt: float) -> np.ndarray | None:
+        """The camera's orientation in NED at ``stamp`` (nearest sample), or None."""
+        i = _nearest(self.attitude[:, 0], stamp, max_dt)
+        if i is None:
+            return None
+        return rotation_from_euler(*self.attitude[i, 1:]) @ self.body_T_camera[:3, :3]
+
+    def camera_depth(self, stamp: float, max_dt: float) -> float | None:
+        """The camera centre's depth at ``stamp`` (the body depth plus the lever arm,
+        turned by the attitude when there is one), or None."""
+        i = _nearest(self.depth[:, 0], stamp, max_dt)
+        if i is None:
+            return None
+        j = _nearest(self.attitude[:, 0], stamp, max_dt)
+        ned_R_body = np.eye(3) if j is None else rotation_from_euler(*self.attitude[j, 1:])
+        return float(self.depth[i, 1] + (ned_R_body @ self.body_T_camera[:3, 3])[2])
+
+
+@dataclass
+class _VehiclePriors:
+    gauge: gtsam.NonlinearFactorGraph
+    factors: dict[int, list[gtsam.NonlinearFactor]]
+    ups: dict[int, np.ndarray]  # measured up direction in the camera frame
+    depths: dict[int, float]  # camera z in the map the depth prior asks for
+    report: dict[str, Any]
+
+
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b."""
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.clip(a @ b, -1.0, 1.0))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        axis = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        s = np.linalg.norm(axis)
+    R, _ = cv2.Rodrigues(axis / s * math.atan2(s, c))
+    return R
+
+
+def _vehicle_priors(
+    keyframes: list[_Keyframe],
+    cameras: dict[int, np.ndarray],
+    placed: dict[int, np.ndarray],
+    anchor: int | None,
+    vehicle: VehicleSamples | None,
+    config: MappingConfig,
+    prior: TagMap | None,
+) -> _VehiclePriors:
+    """Gravity-align the initialization in place and build the prior factors and
+    the anchor's gauge (see the section comment)."""
+    if prior is not None or anchor is None:
+        raise MappingError(
+            "attitude/depth priors need an anchor tag, not a prior map (its frame's up is unknown)"
+        )
+    if vehicle is None or len(vehicle.attitude) == 0:
+        raise MappingError("attitude/depth priors need the recording's attitude samples")
+    dt = config.vehicle_max_dt
+    ups: dict[int, np.ndarray] = {}
+    for kf in keyframes:
+        if kf.index in cameras:
+            ned_R_camera = vehicle.ned_R_camera(kf.stamp, dt)
+            if ned_R_camera is not None:
+                ups[kf.index] = ned_R_camera.T @ np.array([0.0, 0.0, -1.0])
+    if len(ups) < 2:
+        stamps = [kf.stamp for kf in keyframes]
+        raise MappingError(
+            f"only {len(ups)} keyframes have an attitude sample within {dt} s "
+            f"(keyframes t={min(stamps):.3f}..{max(stamps):.3f}, attitude "
+            f"t={vehicle.attitude[0, 0]:.3f}..{vehicle.attitude[-1, 0]:.3f}): another clock?"
+        )
+    in_map = np.array([cameras[k][:3, :3] @ u for k, u in ups.items()])
+    mean = in_map.sum(axis=0)
+    mean /= np.linalg.norm(mean)
+    spread = np.degrees(np.arccos(np.clip(in_map @ mean, -1.0, 1.0)))
+    p95 = float(np.percentile(spread, 95))
+    if p95 > ALIGN_MAX_SPREAD_DEG:
+        raise MappingError(
+            f"the attitude samples disagree with the camera orientations by {p95:.1f} degrees "
+            f"(95th percentile): wrong body_T_camera ({vehicle.extrinsic_source}) or clock"
+        )
+    align = np.eye(4)
+    align[:3, :3] = _rotation_between(mean, np.array([0.0, 0.0, 1.0]))
+    for poses in (cameras, placed):
+        for key in poses:
+            poses[key] = align @ poses[key]
+
+    factors: dict[int, list[gtsam.NonlinearFactor]] = {}
+    if config.attitude_sigma_deg is not None:
+        noise = _robust(
+            config, gtsam.noiseModel.Isotropic.Sigma(2, math.radians(config.attitude_sigma_deg))
+        )
+        up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+        for k, u in ups.items():
+            factors.setdefault(k, []).append(
+                gtsam.AttitudeFactorPose3(X(k), up, noise, gtsam.Unit3(u))
+            )
+    depths: dict[int, float] = {}
+    if config.depth_sigma_m is not None:
+        measured = {
+            kf.index: d
+            for kf in keyframes
+            if kf.index in cameras and (d := vehicle.camera_depth(kf.stamp, dt)) is not None
+        }
+        if len(measured) < 2:
+            raise MappingError(f"only {len(measured)} keyframes have a depth sample within {dt} s")
+        z0 = float(np.median([cameras[k][2, 3] + d for k, d in measured.items()]))
+        noise = _robust(
+            config,
+            gtsam.noiseModel.Diagonal.Sigmas(
+                np.array([FREE_SIGMA, FREE_SIGMA, config.depth_sigma_m])
+            ),
+        )
+        for k, d in measured.items():
+            depths[k] = z0 - d
+            target = np.array([cameras[k][0, 3], cameras[k][1, 3], z0 - d])
+            factors.setdefault(k, []).append(gtsam.PoseTranslationPrior3D(X(k), target, noise))
+
+    gauge = gtsam.NonlinearFactorGraph()
+    map_T_anchor = placed[anchor]
+    z_sigma = FREE_SIGMA if depths else HELD_SIGMA
+    gauge.add(
+        gtsam.PoseTranslationPrior3D(
+            L(anchor),
+            map_T_anchor[:3, 3].copy(),
+            gtsam.noiseModel.Diagonal.Sigmas(np.array([HELD_SIGMA, HELD_SIGMA, z_sigma])),
+        )
+    )
+    if config.attitude_sigma_deg is not None:
+        # hold only the yaw: world-frame rotation information diag(free, free, held),
+        # in the tag's tangent (PoseRotationPrior's error is R_anchor^T times the world one)
+        R = map_T_anchor[:3, :3]
+        world = np.diag([FREE_SIGMA**-2, FREE_SIGMA**-2, HELD_SIGMA**-2])
+        rot_noise = gtsam.noiseModel.Gaussian.Information(R.T @ world @ R)
+    else:
+        rot_noise = gtsam.noiseModel.Isotropic.Sigma(3, HELD_SIGMA)
+    gauge.add(gtsam.PoseRotationPrior3D(L(anchor), gtsam.Rot3(map_T_anchor[:3, :3]), rot_noise))
+    report = {
+        "frame": f"gravity-aligned (z up), origin at the centre of anchor tag {anchor}",
+        "extrinsic": vehicle.extrinsic_source,
+        "keyframes_with_attitude": len(ups),
+        "keyframes_with_depth": len(depths),
+        "attitude_factors": sum(1 for _ in ups) if config.attitude_sigma_deg is not None else 0,
+        "depth_factors": len(depths),
+        "initial_tilt_correction_deg": _finite(math.degrees(math.acos(np.clip(mean[2], -1, 1)))),
+        "initial_up_spread_p95_deg": p95,
+    }
+    return _VehiclePriors(gauge, factors, ups, depths, report)
+
+
+def _vehicle_residuals(vp: _VehiclePriors, cams: dict[int, np.ndarray]) -> dict[str, Any]:
+    """Attitude (degrees) and depth (m) residuals at the optimum, for the report."""
+    tilt = [
+        math.degrees(math.acos(float(np.clip((cams[k][:3, :3] @ u)[2], -1.0, 1.0))))
+        for k, u in vp.ups.items()
+        if k in cams
+    ]
+    dz = [cams[k][2, 3] - z for k, z in vp.depths.items() if k in cams]
+    return {"attitude_residual_rms_deg": _rms(tilt), "depth_residual_rms_m": _rms(dz)}
+
+
+def _rms(values: list[float]) -> float | None:
+    return _finite(np.sqrt(np.mean(np.square(values)))) if values else None
+
+
 # --- incremental ------------------------------------------------------------------
 
 
@@ -1098,6 +1439,8 @@ class Mapper:
         prior: TagMap | None = None,
     ) -> None:
         _check_prior(prior, config)
+        if config.vehicle_priors:
+            raise MappingError("attitude/depth priors are batch-only (build_map), not the Mapper")
         self.camera = camera
         self.config = config
         self.prior = prior

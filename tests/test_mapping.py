@@ -632,3 +632,192 @@ def test_sparse_wall_targets(sim_dataset):
     result, acc, _, _ = _map_and_localize(sim_dataset("sparse_wall", 120, seed=1))
     assert acc.missing == [], result.report["excluded"]
     assert acc.position_mean <= 0.010, acc.position_errors
+
+
+# --- attitude and depth priors ------------------------------------------------------
+
+
+def _floor_chain(att_deg: float = 0.2, depth_m: float = 0.005, seed: int = 5):
+    """A chain of ten floor tags 0.8 m apart under a down-looking camera 1.2 m above
+    (mostly one tag in view, two at the hand-overs): the map bends out of the floor
+    plane as roll/pitch drift. The anchor (tag 0) lies on an 8-degree slope, so its
+    frame is not gravity-aligned. The vehicle rolls and pitches by ~4 degrees; its
+    attitude and depth samples are the truth plus noise (yaw off by 0.5 rad: only
+    roll and pitch may be used), stamped 10 ms off the frames."""
+    from onboard.mavlink import euler_from_rotation, make_ned_T_map
+    from tagdock.mapping import VehicleSamples, make_body_T_camera, rotation_from_euler
+
+    rng = np.random.default_rng(seed)
+    spacing, n = 0.8, 10
+    tilted = rotation_from_euler(math.radians(8.0), 0.0, 0.0)  # tag 0, the anchor, on a slope
+    truth = TagMap(
+        {
+            i: Tag(
+                i,
+                0.15,
+                make_transform(
+                    tilted if i == 0 else np.eye(3), [spacing * i, 0.1 * math.sin(i), 0]
+                ),
+            )
+            for i in range(n)
+        }
+    )
+    ned_T_map = make_ned_T_map(30.0, [1.0, 2.0, 3.0])
+    body_T_camera = make_body_T_camera([0.2, 0.0, 0.1], [0.0, -90.0, 0.0])
+    poses = []
+    for x in np.arange(0, spacing * (n - 1) + 1e-9, 0.04):
+        roll, pitch = rng.normal(0, math.radians(4), 2)
+        map_R_body = rotation_from_euler(roll, pitch, 0.3 * math.sin(x)) @ np.diag([1, -1, -1])
+        map_T_body = make_transform(map_R_body, np.array([x, 0.0, 1.2]) + rng.normal(0, 0.02, 3))
+        poses.append(map_T_body @ body_T_camera)
+    stamps = [0.1 * k for k in range(len(poses))]
+    frames = [
+        (s, detect_synthetic(CAMERA, truth, T, rng, 0.5))
+        for s, T in zip(stamps, poses, strict=True)
+    ]
+    att, dep = [], []
+    for s, T in zip(stamps, poses, strict=True):
+        ned_T_body = ned_T_map @ T @ invert(body_T_camera)
+        assert np.allclose(
+            ned_T_body[:3, :3], ned_T_map[:3, :3] @ T[:3, :3] @ body_T_camera[:3, :3].T
+        )
+        roll, pitch, yaw = euler_from_rotation(ned_T_body[:3, :3])
+        a = math.radians(att_deg)
+        att.append((s + 0.01, roll + rng.normal(0, a), pitch + rng.normal(0, a), yaw + 0.5))
+        dep.append((s - 0.01, ned_T_body[2, 3] + rng.normal(0, depth_m)))
+    return truth, frames, VehicleSamples(np.array(att), np.array(dep), body_T_camera)
+
+
+@pytest.fixture(scope="module")
+def floor_chain():
+    return _floor_chain()
+
+
+def _tilt_deg(truth_T_estimate: np.ndarray) -> float:
+    """How far the estimated map's z axis is from the true (gravity) up."""
+    return math.degrees(math.acos(np.clip(truth_T_estimate[2, 2], -1.0, 1.0)))
+
+
+def test_vehicle_priors_reduce_the_bending_of_a_weak_chain(floor_chain):
+    truth, frames, vehicle = floor_chain
+    results = {}
+    for name, config in {
+        "none": MappingConfig(),
+        "attitude": MappingConfig(attitude_sigma_deg=0.2),
+        "depth": MappingConfig(depth_sigma_m=0.005),
+        "both": MappingConfig(attitude_sigma_deg=0.2, depth_sigma_m=0.005),
+    }.items():
+        result = build_map(frames, CAMERA, config, vehicle=vehicle)
+        results[name] = (result, map_error(result.tag_map, truth))
+    none = results["none"][1]
+    assert len(none.ids) == 10 and none.position_mean > 0.008  # the geometry is weak
+    for name, limit in (("attitude", 0.6), ("depth", 0.7), ("both", 0.35)):
+        result, acc = results[name]
+        assert len(acc.ids) == 10
+        assert acc.position_mean < limit * none.position_mean, name
+        vp = result.report["vehicle_priors"]
+        assert vp["keyframes_with_attitude"] == result.report["keyframes"]
+        if name != "depth":  # roll/pitch priors make the map frame gravity-aligned (z up)
+            assert _tilt_deg(acc.truth_T_estimate) < 1.5, name
+    assert results["both"][1].rotation_mean_deg < none.rotation_mean_deg
+    vp = results["both"][0].report["vehicle_priors"]
+    assert vp["attitude_factors"] == vp["depth_factors"] == results["both"][0].report["keyframes"]
+    assert 0.05 < vp["attitude_residual_rms_deg"] < 0.4  # the 0.2-degree sample noise
+    assert vp["depth_residual_rms_m"] < 0.01
+    # without priors the frame is the anchor's, 8 degrees off gravity
+    assert results["none"][0].report["vehicle_priors"] is None
+    assert 7.0 < _tilt_deg(none.truth_T_estimate) < 9.0
+
+
+def test_vehicle_priors_refuse_a_wrong_extrinsic_or_clock(floor_chain):
+    from tagdock.mapping import VehicleSamples, make_body_T_camera
+
+    truth, frames, vehicle = floor_chain
+    config = MappingConfig(attitude_sigma_deg=0.2)
+    forward = VehicleSamples(vehicle.attitude, vehicle.depth, make_body_T_camera())
+    with pytest.raises(MappingError, match="disagree with the camera orientations"):
+        build_map(frames, CAMERA, config, vehicle=forward)
+    late = vehicle.attitude.copy()
+    late[:, 0] += 1000.0  # wall-clock samples against sim-time frames
+    shifted = VehicleSamples(late, vehicle.depth, vehicle.body_T_camera)
+    with pytest.raises(MappingError, match="another clock"):
+        build_map(frames, CAMERA, config, vehicle=shifted)
+    with pytest.raises(MappingError, match="attitude samples"):
+        build_map(frames, CAMERA, config)
+    with pytest.raises(MappingError, match="not a prior map"):
+        build_map(frames, CAMERA, config, prior=truth, vehicle=vehicle)
+    with pytest.raises(MappingError, match="batch-only"):
+        Mapper(CAMERA, config)
+    with pytest.raises(MappingError, match="depth_sigma_m"):
+        MappingConfig(depth_sigma_m=0.0)
+
+
+def test_body_T_camera_matches_the_agent():
+    from onboard.mavlink import make_body_T_camera as agent_body_T_camera
+    from tagdock.mapping import make_body_T_camera
+
+    for position, rpy in (([0, 0, 0], [0, 0, 0]), ([0.2, -0.1, 0.3], [5.0, -90.0, 20.0])):
+        assert np.allclose(make_body_T_camera(position, rpy), agent_body_T_camera(position, rpy))
+
+
+def test_vehicle_samples_from_a_recording(tmp_path):
+    from tagdock.detect import TagSpec
+    from tagdock.mapping import VehicleSamples, make_body_T_camera, rotation_from_euler
+    from tagdock.messages import DetectionsMsg
+    from tagdock.recording import RecordingWriter, open_recording
+
+    path = tmp_path / "rec.mcap"
+    with RecordingWriter(path) as rec:
+        rec.set_source(CAMERA, TagSpec(), camera_rpy_deg="[0, -90, 0]")
+        rec.write_detections(DetectionsMsg.from_detections(1.0, 0, []))
+        rec.write_attitude(1.02, 0.1, -0.05, 2.0)
+        rec.write_attitude(0.98, 0.0, 0.0, 1.0)
+        rec.write_depth(1.0, 2.5, "scaled_pressure2")
+    vehicle = VehicleSamples.from_dataset(open_recording(path))
+    assert np.allclose(vehicle.attitude, [[0.98, 0, 0, 1.0], [1.02, 0.1, -0.05, 2.0]])
+    assert np.allclose(vehicle.depth, [[1.0, 2.5]])
+    assert np.allclose(vehicle.body_T_camera, make_body_T_camera((0, 0, 0), (0, -90, 0)))
+    assert "metadata" in vehicle.extrinsic_source
+    # the nearest sample within the tolerance, else none
+    expected = rotation_from_euler(0.1, -0.05, 2.0) @ vehicle.body_T_camera[:3, :3]
+    assert np.allclose(vehicle.ned_R_camera(1.015, 0.01), expected)
+    assert vehicle.ned_R_camera(1.5, 0.05) is None
+    assert vehicle.camera_depth(1.0, 0.05) == pytest.approx(2.5)
+
+
+def test_cli_map_with_vehicle_priors(floor_chain, tmp_path, capsys):
+    from tagdock.cli import main
+    from tagdock.detect import TagSpec
+    from tagdock.messages import DetectionsMsg
+    from tagdock.recording import RecordingWriter
+
+    truth, frames, vehicle = floor_chain
+    path = tmp_path / "rec.mcap"
+    with RecordingWriter(path) as rec:
+        rec.set_source(
+            CAMERA, TagSpec(), camera_position="[0.2, 0, 0.1]", camera_rpy_deg="[0, -90, 0]"
+        )
+        for k, (stamp, tags) in enumerate(frames):
+            rec.write_detections(DetectionsMsg.from_detections(stamp, k, tags))
+        for stamp, roll, pitch, yaw in vehicle.attitude:
+            rec.write_attitude(stamp, roll, pitch, yaw)
+        for stamp, depth in vehicle.depth:
+            rec.write_depth(stamp, depth, "scaled_pressure2")
+    out = tmp_path / "map.json"
+    args = ["map", str(path), "--out", str(out), "--no-progress"]
+    assert main([*args, "--attitude-prior", "0.2", "--depth-prior", "0.005"]) == 0
+    err = capsys.readouterr().err
+    assert "gravity-aligned" in err and "recording metadata" in err
+    from tagdock.tagmap import load_map
+
+    acc = map_error(load_map(out), truth)
+    assert acc.position_mean < 0.005 and _tilt_deg(acc.truth_T_estimate) < 1.5
+    out.unlink()
+    assert main([*args, "--attitude-prior", "0.2", "--camera-rpy-deg", "0", "0", "0"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "disagree" in err[-1] and not out.exists()
+    with pytest.raises(SystemExit):
+        main(["map", "--help"])
+    text = capsys.readouterr().out
+    for flag in ("--attitude-prior", "--depth-prior", "--camera-rpy-deg", "--prior-max-dt"):
+        assert flag in text
