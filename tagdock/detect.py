@@ -856,8 +856,11 @@ def _intersect(lines: np.ndarray) -> np.ndarray:
     a1, b1, c1 = prev[..., 0], prev[..., 1], prev[..., 2]
     a2, b2, c2 = lines[..., 0], lines[..., 1], lines[..., 2]
     det = a1 * b2 - a2 * b1
-    det = np.where(np.abs(det) < 1e-6, np.nan, det)
-    return np.stack([(c1 * b2 - c2 * b1) / det, (a1 * c2 - a2 * c1) / det], axis=2)
+    det[np.abs(det) < 1e-6] = np.nan
+    out = np.empty((*lines.shape[:-1], 2))
+    np.divide(c1 * b2 - c2 * b1, det, out=out[..., 0])
+    np.divide(a1 * c2 - a2 * c1, det, out=out[..., 1])
+    return out
 
 
 def offset_quads(quads: np.ndarray, distance: float | np.ndarray) -> np.ndarray:
