@@ -471,8 +471,8 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
         default=c.depth_sigma_m,
         metavar="M",
         help="a recording's depth samples as a prior on each keyframe camera's height, "
-        "1 sigma in metres; needs the attitude samples too, for the gravity alignment "
-        "(default: off)",
+        "1 sigma in metres; needs the attitude samples too (the map is gravity-aligned; "
+        "without --attitude-prior they enter at 2 degrees) (default: off)",
     )
     p.add_argument(
         "--camera-position",

@@ -1128,9 +1128,11 @@ def _position_sigma(cov: np.ndarray | None) -> float | None:
 # sample (``map_R_camera @ camera_R_ned @ (0, 0, -1)``, averaged), refusing when the
 # keyframes disagree (a wrong extrinsic or another clock), (2) rotates the whole
 # initialization about the anchor so that this direction is +z, and (3) holds the
-# anchor loosely where the priors decide: its position (but its height when depth
-# priors set it) and only the yaw of its orientation when attitude priors set the
-# tilt. The map is then gravity-aligned: z up, origin at the anchor's centre, the
+# anchor only where the priors do not decide: its position (but its height when
+# depth priors set it) and the yaw of its orientation (the roll/pitch factors set its
+# tilt; depth priors alone take them too, at DEPTH_ONLY_TILT_SIGMA_DEG, since a tilt
+# held from the vision-drifted initialization would fight the depths over a long
+# chain). The map is then gravity-aligned: z up, origin at the anchor's centre, the
 # yaw of the anchor's initial pose; the anchor tag is no longer the identity.
 # Only roll and pitch enter the graph: the compass yaw is left out (magnetically
 # unreliable near a steel tank or dock, and vision holds yaw well).
@@ -1147,6 +1149,9 @@ ALIGN_MAX_SPREAD_DEG = 10.0
 # Sigmas of what the vehicle priors leave free (m, rad) and of the anchor's held yaw.
 FREE_SIGMA = 1e2
 HELD_SIGMA = 1e-5
+# Depth priors alone still take the roll/pitch samples, loosely, so that gravity (not
+# the vision-drifted initialization) decides the map's tilt and the depths agree with it.
+DEPTH_ONLY_TILT_SIGMA_DEG = 2.0
 
 
 def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -1341,15 +1346,11 @@ def _vehicle_priors(
             poses[key] = align @ poses[key]
 
     factors: dict[int, list[gtsam.NonlinearFactor]] = {}
-    if config.attitude_sigma_deg is not None:
-        noise = _robust(
-            config, gtsam.noiseModel.Isotropic.Sigma(2, math.radians(config.attitude_sigma_deg))
-        )
-        up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
-        for k, u in ups.items():
-            factors.setdefault(k, []).append(
-                gtsam.AttitudeFactorPose3(X(k), up, noise, gtsam.Unit3(u))
-            )
+    attitude_sigma_deg = config.attitude_sigma_deg or DEPTH_ONLY_TILT_SIGMA_DEG
+    noise = _robust(config, gtsam.noiseModel.Isotropic.Sigma(2, math.radians(attitude_sigma_deg)))
+    up = gtsam.Unit3(np.array([0.0, 0.0, 1.0]))
+    for k, u in ups.items():
+        factors.setdefault(k, []).append(gtsam.AttitudeFactorPose3(X(k), up, noise, gtsam.Unit3(u)))
     depths: dict[int, float] = {}
     if config.depth_sigma_m is not None:
         measured = {
@@ -1381,21 +1382,19 @@ def _vehicle_priors(
             gtsam.noiseModel.Diagonal.Sigmas(np.array([HELD_SIGMA, HELD_SIGMA, z_sigma])),
         )
     )
-    if config.attitude_sigma_deg is not None:
-        # hold only the yaw: world-frame rotation information diag(free, free, held),
-        # in the tag's tangent (PoseRotationPrior's error is R_anchor^T times the world one)
-        R = map_T_anchor[:3, :3]
-        world = np.diag([FREE_SIGMA**-2, FREE_SIGMA**-2, HELD_SIGMA**-2])
-        rot_noise = gtsam.noiseModel.Gaussian.Information(R.T @ world @ R)
-    else:
-        rot_noise = gtsam.noiseModel.Isotropic.Sigma(3, HELD_SIGMA)
+    # hold only the anchor's yaw: world-frame rotation information diag(free, free, held),
+    # in the tag's tangent (PoseRotationPrior's error is R_anchor^T times the world one)
+    R = map_T_anchor[:3, :3]
+    world = np.diag([FREE_SIGMA**-2, FREE_SIGMA**-2, HELD_SIGMA**-2])
+    rot_noise = gtsam.noiseModel.Gaussian.Information(R.T @ world @ R)
     gauge.add(gtsam.PoseRotationPrior3D(L(anchor), gtsam.Rot3(map_T_anchor[:3, :3]), rot_noise))
     report = {
         "frame": f"gravity-aligned (z up), origin at the centre of anchor tag {anchor}",
         "extrinsic": vehicle.extrinsic_source,
         "keyframes_with_attitude": len(ups),
         "keyframes_with_depth": len(depths),
-        "attitude_factors": sum(1 for _ in ups) if config.attitude_sigma_deg is not None else 0,
+        "attitude_factors": len(ups),
+        "attitude_sigma_deg": attitude_sigma_deg,
         "depth_factors": len(depths),
         "initial_tilt_correction_deg": _finite(math.degrees(math.acos(np.clip(mean[2], -1, 1)))),
         "initial_up_spread_p95_deg": p95,

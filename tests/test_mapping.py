@@ -711,14 +711,14 @@ def test_vehicle_priors_reduce_the_bending_of_a_weak_chain(floor_chain):
         results[name] = (result, map_error(result.tag_map, truth))
     none = results["none"][1]
     assert len(none.ids) == 10 and none.position_mean > 0.008  # the geometry is weak
-    for name, limit in (("attitude", 0.6), ("depth", 0.7), ("both", 0.35)):
+    for name, limit in (("attitude", 0.6), ("depth", 0.5), ("both", 0.35)):
         result, acc = results[name]
         assert len(acc.ids) == 10
         assert acc.position_mean < limit * none.position_mean, name
         vp = result.report["vehicle_priors"]
         assert vp["keyframes_with_attitude"] == result.report["keyframes"]
-        if name != "depth":  # roll/pitch priors make the map frame gravity-aligned (z up)
-            assert _tilt_deg(acc.truth_T_estimate) < 1.5, name
+        # the map frame is gravity-aligned (z up), not the sloped anchor's
+        assert _tilt_deg(acc.truth_T_estimate) < 1.5, name
     assert results["both"][1].rotation_mean_deg < none.rotation_mean_deg
     vp = results["both"][0].report["vehicle_priors"]
     assert vp["attitude_factors"] == vp["depth_factors"] == results["both"][0].report["keyframes"]
