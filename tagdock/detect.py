@@ -602,7 +602,8 @@ def decode_quads(
     inner = slice(1 + border_bits, 1 + border_bits + bits)
     # blur pulls a lone cell toward its neighbours: sharpen the cell values
     # (AprilTag 3's decode_sharpening) before thresholding
-    padded = np.pad(values, ((0, 0), (1, 1), (1, 1)), mode="edge")
+    edge = np.clip(np.arange(-1, cells + 3), 0, cells + 1)  # edge padding (np.pad is slow)
+    padded = values[:, edge][:, :, edge]
     laplacian = 4.0 * values - (
         padded[:, :-2, 1:-1] + padded[:, 2:, 1:-1] + padded[:, 1:-1, :-2] + padded[:, 1:-1, 2:]
     )
@@ -610,7 +611,7 @@ def decode_quads(
     for i in np.flatnonzero(contrast_ok):
         cell_bits = values[i] > threshold[i]
         cell_bits[inner, inner] = sharp[i, inner, inner] > threshold[i]
-        bright_border = np.mean(cell_bits[border])
+        bright_border = float(cell_bits[border].mean())
         plausible[i] = bright_border <= 0.35
         if bright_border > 0.2:
             continue
