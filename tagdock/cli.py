@@ -400,7 +400,8 @@ def _add_map(sub: argparse._SubParsersAction) -> None:
         "--anchor",
         type=int,
         metavar="ID",
-        help="the tag that defines the map frame (its pose is the identity); default: the "
+        help="the tag that defines the map frame (its pose is the identity; with vehicle "
+        "priors its centre is the origin of a gravity-aligned frame); default: the "
         "lowest id seen together with another tag",
     )
     p.add_argument(
