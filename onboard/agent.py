@@ -119,6 +119,9 @@ class Agent:
         self._next_thumbnail = 0.0
         self._last_record_stamp = -math.inf
         self._last_autopilot: tuple[float | None, float | None] = (None, None)
+        # frames' clock minus time.monotonic(), from the newest frame: autopilot samples
+        # are recorded on the frames' clock so the mapper can pair them with detections
+        self._frame_clock_offset: float | None = None
         self._cpu = (time.monotonic(), _cpu_seconds())
         self._cpu_percent: float | None = None
         self._active_camera: CameraModel | None = None
@@ -163,6 +166,8 @@ class Agent:
 
     def step(self, frame: CameraFrame) -> None:
         """One frame: detect, localize, publish. Never raises for a bad frame."""
+        if frame.captured is not None:
+            self._frame_clock_offset = frame.stamp - frame.captured
         try:
             self._step(frame)
         except Exception as exc:  # one bad frame must not stop the vehicle's localization
@@ -321,6 +326,8 @@ class Agent:
                 self.grabber.map_gt,
                 vehicle=self.settings.vehicle,
                 source=self.settings.source or "",
+                camera_position=json.dumps(self.settings.camera_position),
+                camera_rpy_deg=json.dumps(self.settings.camera_rpy_deg),
             )
         rec.write_detections(detections)
         rec.write_pose(pose)
@@ -389,14 +396,16 @@ class Agent:
                 log.warning("%s", self.last_error)
 
     def record_autopilot(self) -> None:
-        if self.recorder is None or self.mavlink is None:
+        if self.recorder is None or self.mavlink is None or self._frame_clock_offset is None:
             return
         state = self.mavlink.autopilot()
+        offset = self._frame_clock_offset
         if state.attitude_time is not None and state.attitude_time != self._last_autopilot[0]:
             a = state.attitude
-            self.recorder.write_attitude(time.time(), a.roll, a.pitch, a.yaw)
+            self.recorder.write_attitude(state.attitude_time + offset, a.roll, a.pitch, a.yaw)
         if state.depth_time is not None and state.depth_time != self._last_autopilot[1]:
-            self.recorder.write_depth(time.time(), state.depth, state.depth_source or "")
+            stamp = state.depth_time + offset
+            self.recorder.write_depth(stamp, state.depth, state.depth_source or "")
         self._last_autopilot = (state.attitude_time, state.depth_time)
 
     def maybe_publish_status(self) -> None:
