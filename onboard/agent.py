@@ -43,7 +43,7 @@ from tagdock.camera import CameraModel, load_camera
 from tagdock.dataset import parse_tags_json
 from tagdock.detect import Detector, DetectorConfig, TagDetection, TagSpec
 from tagdock.errors import MapError, TagdockError
-from tagdock.geometry import matrix_to_quaternion_xyzw
+from tagdock.geometry import make_body_T_camera, matrix_to_quaternion_xyzw
 from tagdock.localize import LocalizationResult, Localizer
 from tagdock.messages import LinkState, PoseMsg, StatusMsg
 from tagdock.tagmap import TagMap, load_map, loads_map, save_map
@@ -129,7 +129,7 @@ class Agent:
         self._last_fix_frame: int | None = None
         self._vision = None
         if mavlink is not None:
-            from onboard.mavlink import VisionOutput, make_body_T_camera, make_ned_T_map
+            from onboard.mavlink import VisionOutput, make_ned_T_map
 
             self._vision = VisionOutput(
                 mavlink,

@@ -35,13 +35,18 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from tagdock.geometry import invert, make_transform, matrix_to_quaternion_xyzw, skew
+from tagdock.geometry import (
+    euler_from_rotation,
+    invert,
+    make_transform,
+    matrix_to_quaternion_xyzw,
+    rotation_from_euler,
+    skew,
+)
 from tagdock.messages import LinkState
 
 log = logging.getLogger("tagdock.agent.mavlink")
 
-# camera optical axes expressed in a forward-looking mount frame (FRD)
-MOUNT_R_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 GRAVITY = 9.80665
 QUALITY_WORST_STD_M = 0.5  # position std at which ODOMETRY quality reaches 0
 ROTATION_DRIFT_RAD_S = 0.005  # attitude growth while propagating with the autopilot's attitude
@@ -49,28 +54,6 @@ DEPTH_STD_M = 0.05
 
 
 # --- frames ------------------------------------------------------------------------------
-
-
-def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (aerospace ZYX)."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def euler_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
-    """(roll, pitch, yaw) of a rotation, ZYX."""
-    pitch = -math.asin(max(-1.0, min(1.0, float(R[2, 0]))))
-    roll = math.atan2(float(R[2, 1]), float(R[2, 2]))
-    yaw = math.atan2(float(R[1, 0]), float(R[0, 0]))
-    return roll, pitch, yaw
 
 
 def make_ned_T_map(heading_deg: float = 0.0, origin_ned: list[float] | None = None) -> np.ndarray:
@@ -81,15 +64,6 @@ def make_ned_T_map(heading_deg: float = 0.0, origin_ned: list[float] | None = No
     z_axis = [0.0, 0.0, -1.0]
     R = np.array([x_axis, y_axis, z_axis]).T
     return make_transform(R, np.array(origin_ned or [0.0, 0.0, 0.0], dtype=float))
-
-
-def make_body_T_camera(
-    position: list[float] | None = None, rpy_deg: list[float] | None = None
-) -> np.ndarray:
-    """``body_T_camera`` from the camera's position (body FRD, m) and mount angles."""
-    roll, pitch, yaw = (math.radians(a) for a in (rpy_deg or [0.0, 0.0, 0.0]))
-    R = rotation_from_euler(roll, pitch, yaw) @ MOUNT_R_OPTICAL
-    return make_transform(R, np.array(position or [0.0, 0.0, 0.0], dtype=float))
 
 
 def adjoint(a_T_b: np.ndarray) -> np.ndarray:

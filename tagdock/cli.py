@@ -516,12 +516,12 @@ def _run_map(args: argparse.Namespace) -> int:
 
     from tagdock.dataset import open_dataset
     from tagdock.errors import MappingError
+    from tagdock.geometry import make_body_T_camera
     from tagdock.mapping import (
         MappingConfig,
         VehicleSamples,
         build_map,
         dataset_frames,
-        make_body_T_camera,
     )
     from tagdock.tagmap import load_map, save_map, write_text_atomic
 

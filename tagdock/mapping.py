@@ -55,7 +55,12 @@ from gtsam.symbol_shorthand import C, L, P, X
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
 from tagdock.errors import MappingError
-from tagdock.geometry import invert, transform_to_rvec_tvec
+from tagdock.geometry import (
+    invert,
+    make_body_T_camera,
+    rotation_from_euler,
+    transform_to_rvec_tvec,
+)
 from tagdock.geometry import rvec_tvec_to_transform as _rvec_tvec_to_transform
 from tagdock.tagmap import DEFAULT_FAMILY, Tag, TagMap, tag_object_points
 
@@ -1141,8 +1146,6 @@ def _position_sigma(cov: np.ndarray | None) -> float | None:
 # on the camera position with only z weighted, ``z = z0 - depth`` with z0 (the
 # map origin's depth) estimated from the aligned initialization.
 
-# Camera optical axes (x right, y down, z forward) in a forward-looking FRD mount.
-MOUNT_R_OPTICAL = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 # Keyframes whose attitude-derived up direction (in the initialized map) is further
 # than this from the mean (95th percentile) mean a wrong body_T_camera or clock.
 ALIGN_MAX_SPREAD_DEG = 10.0
@@ -1152,32 +1155,6 @@ HELD_SIGMA = 1e-5
 # Depth priors alone still take the roll/pitch samples, loosely, so that gravity (not
 # the vision-drifted initialization) decides the map's tilt and the depths agree with it.
 DEPTH_ONLY_TILT_SIGMA_DEG = 2.0
-
-
-def rotation_from_euler(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)``: MAVLink's ZYX attitude as ``ned_R_body``."""
-    cr, sr = math.cos(roll), math.sin(roll)
-    cp, sp = math.cos(pitch), math.sin(pitch)
-    cy, sy = math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
-
-
-def make_body_T_camera(
-    position: Iterable[float] = (0.0, 0.0, 0.0), rpy_deg: Iterable[float] = (0.0, 0.0, 0.0)
-) -> np.ndarray:
-    """``body_T_camera`` from the camera's position (body FRD, m) and mount roll,
-    pitch, yaw (degrees; 0, 0, 0 looks forward), as the agent's settings give it."""
-    roll, pitch, yaw = (math.radians(float(a)) for a in rpy_deg)
-    T = np.eye(4)
-    T[:3, :3] = rotation_from_euler(roll, pitch, yaw) @ MOUNT_R_OPTICAL
-    T[:3, 3] = np.asarray(list(position), dtype=float)
-    return T
 
 
 def _nearest(stamps: np.ndarray, stamp: float, max_dt: float) -> int | None:

@@ -306,7 +306,8 @@ class FakeArduSub:
 
 @pytest.mark.timeout(120)
 def test_fixes_reach_ardusub_and_dropouts_are_carried(dataset, listener, tmp_path):
-    from onboard.mavlink import make_body_T_camera, make_ned_T_map, to_ned
+    from onboard.mavlink import make_ned_T_map, to_ned
+    from tagdock.geometry import make_body_T_camera
 
     source = restamped(dataset, tmp_path / "gap", dt=0.1, blanks=8)
     port = free_port(socket.SOCK_DGRAM)

@@ -645,7 +645,8 @@ def _floor_chain(att_deg: float = 0.2, depth_m: float = 0.005, seed: int = 5):
     attitude and depth samples are the truth plus noise (yaw off by 0.5 rad: only
     roll and pitch may be used), stamped 10 ms off the frames."""
     from onboard.mavlink import euler_from_rotation, make_ned_T_map
-    from tagdock.mapping import VehicleSamples, make_body_T_camera, rotation_from_euler
+    from tagdock.geometry import make_body_T_camera, rotation_from_euler
+    from tagdock.mapping import VehicleSamples
 
     rng = np.random.default_rng(seed)
     spacing, n = 0.8, 10
@@ -730,7 +731,8 @@ def test_vehicle_priors_reduce_the_bending_of_a_weak_chain(floor_chain):
 
 
 def test_vehicle_priors_refuse_a_wrong_extrinsic_or_clock(floor_chain):
-    from tagdock.mapping import VehicleSamples, make_body_T_camera
+    from tagdock.geometry import make_body_T_camera
+    from tagdock.mapping import VehicleSamples
 
     truth, frames, vehicle = floor_chain
     config = MappingConfig(attitude_sigma_deg=0.2)
@@ -752,17 +754,10 @@ def test_vehicle_priors_refuse_a_wrong_extrinsic_or_clock(floor_chain):
         MappingConfig(depth_sigma_m=0.0)
 
 
-def test_body_T_camera_matches_the_agent():
-    from onboard.mavlink import make_body_T_camera as agent_body_T_camera
-    from tagdock.mapping import make_body_T_camera
-
-    for position, rpy in (([0, 0, 0], [0, 0, 0]), ([0.2, -0.1, 0.3], [5.0, -90.0, 20.0])):
-        assert np.allclose(make_body_T_camera(position, rpy), agent_body_T_camera(position, rpy))
-
-
 def test_vehicle_samples_from_a_recording(tmp_path):
     from tagdock.detect import TagSpec
-    from tagdock.mapping import VehicleSamples, make_body_T_camera, rotation_from_euler
+    from tagdock.geometry import make_body_T_camera, rotation_from_euler
+    from tagdock.mapping import VehicleSamples
     from tagdock.messages import DetectionsMsg
     from tagdock.recording import RecordingWriter, open_recording
 

@@ -26,21 +26,24 @@ from onboard.mavlink import (
     decode_attitude,
     depth_from_scaled_pressure,
     depth_from_vfr_hud,
-    euler_from_rotation,
     from_ned,
     from_upper_triangle,
     heartbeat,
-    make_body_T_camera,
     make_ned_T_map,
     odometry,
     propagate,
     quality,
-    rotation_from_euler,
     to_ned,
     upper_triangle,
     vision_position_estimate,
 )
-from tagdock.geometry import make_transform, se3_exp
+from tagdock.geometry import (
+    euler_from_rotation,
+    make_body_T_camera,
+    make_transform,
+    rotation_from_euler,
+    se3_exp,
+)
 
 
 def free_udp_port() -> int:
