@@ -184,10 +184,8 @@ def _add_localize(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_localize(args: argparse.Namespace) -> int:
-    from tagdock.dataset import format_stamp, open_dataset, write_tum
-    from tagdock.detect import Detector
+    from tagdock.dataset import format_stamp, iter_detections, open_dataset, write_tum
     from tagdock.localize import Localizer
-    from tagdock.messages import DetectionsMsg
     from tagdock.tagmap import load_map, write_text_atomic
 
     tag_map = load_map(args.map)
@@ -196,14 +194,16 @@ def _run_localize(args: argparse.Namespace) -> int:
     poses = []
     dropouts: list[tuple[float, int, str]] = []
     times: list[float] = []
-    for stamp, index, tags in _iter_detections(dataset, args, Detector, DetectionsMsg):
-        t0 = time.perf_counter()
-        result = localizer.localize(tags, tag_map, method=args.method)
-        times.append(time.perf_counter() - t0)
-        if result.status == "fix":
-            poses.append((stamp, result.map_T_camera))
-        else:
-            dropouts.append((stamp, index, str(result.reason)))
+    with _progress(len(dataset), "localize", not args.no_progress) as bar:
+        for stamp, index, tags in iter_detections(dataset, detector_config(args)):
+            t0 = time.perf_counter()
+            result = localizer.localize(tags, tag_map, method=args.method)
+            times.append(time.perf_counter() - t0)
+            if result.status == "fix":
+                poses.append((stamp, result.map_T_camera))
+            else:
+                dropouts.append((stamp, index, str(result.reason)))
+            bar.update(1)
     write_tum(args.out, poses, f"map_T_camera from tagdock localize --method {args.method}")
     if args.dropouts:
         rows = ["stamp,frame,reason"] + [f"{format_stamp(s)},{i},{r}" for s, i, r in dropouts]
@@ -226,23 +226,6 @@ def _run_localize(args: argparse.Namespace) -> int:
             f"{err.rotation_median_deg:.3f}°"
         )
     return 0
-
-
-def _iter_detections(dataset, args, detector_cls, detections_msg_cls):
-    """(stamp, frame index, tags) per frame: recorded detections when the dataset
-    is a recording without images, else freshly detected ones."""
-    if not dataset.frames and dataset.detections is not None:
-        with _progress(len(dataset.detections), "localize", not args.no_progress) as bar:
-            for payload in dataset.detections:
-                msg = detections_msg_cls.model_validate(payload)
-                bar.update(1)
-                yield msg.stamp, msg.frame, msg.to_detections()
-        return
-    detector = detector_cls(dataset.camera, dataset.spec, detector_config(args))
-    with _progress(len(dataset.frames), "localize", not args.no_progress) as bar:
-        for frame in dataset.iter_frames():
-            bar.update(1)
-            yield frame.stamp, frame.index, detector.detect(frame.image).tags
 
 
 # --- tagdock sim ------------------------------------------------------------

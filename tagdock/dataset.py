@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from tagdock.camera import CameraModel, parse_camera
-from tagdock.detect import DICTIONARIES, TagSpec
+from tagdock.detect import DICTIONARIES, TagDetection, TagSpec
 from tagdock.errors import CameraError, DatasetError, MapError
 from tagdock.geometry import pose_to_transform, transform_to_pose
 from tagdock.jsonio import loads_strict
@@ -73,6 +73,36 @@ class Dataset:
 
     def groundtruth_by_stamp(self) -> dict[float, np.ndarray]:
         return dict(self.groundtruth or [])
+
+
+def iter_detections(
+    dataset: Dataset, detector_config: Any = None
+) -> Iterator[tuple[float, int, list[TagDetection]]]:
+    """``(stamp, frame index, tags)`` per frame: the recorded detections of a
+    recording without images, else the detections of each image (with
+    ``detector_config``, a :class:`tagdock.detect.DetectorConfig` or None for the
+    defaults). A recorded payload that does not parse raises MessageError naming it."""
+    if not dataset.frames and dataset.detections is not None:
+        from pydantic import ValidationError
+
+        from tagdock.errors import MessageError
+        from tagdock.messages import DetectionsMsg
+
+        for n, payload in enumerate(dataset.detections):
+            try:
+                msg = DetectionsMsg.model_validate(payload)
+            except ValidationError as exc:
+                raise MessageError(
+                    f"{dataset.path}: detections[{n}] is not a detections payload "
+                    f"({exc.errors()[0]['msg']})"
+                ) from None
+            yield msg.stamp, msg.frame, msg.to_detections()
+        return
+    from tagdock.detect import Detector
+
+    detector = Detector(dataset.camera, dataset.spec, detector_config)
+    for frame in dataset.iter_frames():
+        yield frame.stamp, frame.index, detector.detect(frame.image).tags
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -1660,28 +1660,10 @@ class DatasetFrames:
         return len(self.dataset)
 
     def __iter__(self) -> Iterator[tuple[float, list[TagDetection]]]:
-        from tagdock.errors import MessageError
+        from tagdock.dataset import iter_detections
 
-        if not self.dataset.frames and self.dataset.detections is not None:
-            from pydantic import ValidationError
-
-            from tagdock.messages import DetectionsMsg
-
-            for n, payload in enumerate(self.dataset.detections):
-                try:
-                    msg = DetectionsMsg.model_validate(payload)
-                except ValidationError as exc:
-                    raise MessageError(
-                        f"{self.dataset.path}: detections[{n}] is not a detections payload "
-                        f"({exc.errors()[0]['msg']})"
-                    ) from None
-                yield msg.stamp, msg.to_detections()
-            return
-        from tagdock.detect import Detector
-
-        detector = Detector(self.dataset.camera, self.dataset.spec, self.detector_config)
-        for frame in self.dataset.iter_frames():
-            yield frame.stamp, detector.detect(frame.image).tags
+        for stamp, _, tags in iter_detections(self.dataset, self.detector_config):
+            yield stamp, tags
 
 
 def dataset_frames(dataset: Any, detector_config: Any = None) -> DatasetFrames:

@@ -94,3 +94,15 @@ def test_tum_round_trip(tmp_path):
     back = read_tum(tmp_path / "t.tum")
     assert [s for s, _ in back] == [1.25, 1700000000.123456]
     np.testing.assert_allclose(back[0][1], poses[0][1])
+
+
+def test_recorded_detections_are_iterated_and_a_bad_one_is_named(tmp_path):
+    from tagdock.dataset import Dataset, iter_detections
+    from tagdock.errors import MessageError
+
+    good = {"stamp": 1.5, "frame": 4, "tags": []}
+    recording = Dataset(tmp_path / "r.mcap", CAMERA, TagSpec(), [], detections=[good])
+    assert list(iter_detections(recording)) == [(1.5, 4, [])]
+    bad = Dataset(tmp_path / "r.mcap", CAMERA, TagSpec(), [], detections=[good, {"stamp": 2}])
+    with pytest.raises(MessageError, match=r"detections\[1\]"):
+        list(iter_detections(bad))
