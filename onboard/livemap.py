@@ -385,6 +385,8 @@ class LiveMap:
             gravity_aligned=bool(self.current is not None and self.current.gravity_aligned),
             vehicle_priors=info.get("vehicle_priors"),
             rejected=info.get("rejected", 0),
+            anchor=info.get("anchor"),
+            revoted=info.get("revoted", 0),
             update_p95_ms=info.get("update_p95_ms"),
             update_cpu_p95_ms=info.get("update_cpu_p95_ms"),
             corrections=self.corrections,

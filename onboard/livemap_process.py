@@ -157,6 +157,8 @@ class MapperSession:
                 self.conn.send(("progress", self.epoch, self.done, self._info()))
             return
         live = {**self.meta, "keyframes": self.mapped(), "updated": round(time.time(), 3)}
+        if self.mapper.anchor is not None:
+            live["anchor"] = self.mapper.anchor
         tag_map = replace(tag_map, extra={**tag_map.extra, "live_map": live})
         self.last_map = tag_map
         text = None
@@ -194,6 +196,8 @@ class MapperSession:
         return {
             "keyframes_mapped": self.mapped(),
             "rejected": self.mapper.rejections,
+            "revoted": self.mapper.revotes,
+            "anchor": self.mapper.anchor,
             "vehicle_priors": self.mapper.vehicle_priors,
             "update_p95_ms": round(1e3 * float(np.percentile(times, 95)), 3) if times else None,
             "update_cpu_p95_ms": round(1e3 * float(np.percentile(cpu, 95)), 3) if cpu else None,

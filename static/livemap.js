@@ -17,7 +17,7 @@ function liveMapCard() {
       <dt>tags</dt><dd id="live-tags" data-testid="live-tags">–</dd>
       <dt>keyframes</dt><dd id="live-keyframes">–</dd>
       <dt>received</dt><dd id="live-age">–</dd>
-      <dt>grew from</dt><dd id="live-start">–</dd>
+      <dt>grew from</dt><dd id="live-start" data-testid="live-start">–</dd>
       <dt>vs current</dt><dd id="live-diff" data-testid="live-diff">–</dd>
     </dl>
     <div class="row">
@@ -46,7 +46,9 @@ function renderLiveMap() {
   $("live-tags").textContent = `${info.tags}${info.gravity_aligned ? " (gravity-aligned)" : ""}`;
   $("live-keyframes").textContent = info.keyframes === null ? "–" : info.keyframes;
   $("live-age").textContent = `${fmt(info.age_s, 1)} s ago`;
-  $("live-start").textContent = info.start_version ? `v${info.start_version}` : "nothing (its own frame)";
+  $("live-start").textContent = info.start_version
+    ? `v${info.start_version}`
+    : `nothing (its own frame${info.anchor === null ? "" : `, anchored on tag ${info.anchor}`})`;
   if (info.current_version === null) {
     $("live-diff").textContent = "no version yet";
   } else {

@@ -62,6 +62,7 @@ class LiveMapInfo(BaseModel):
     keyframes: int | None
     gravity_aligned: bool
     start_version: int | None  # the topside version it grew from, if any
+    anchor: int | None  # the tag that holds its frame when it grew from none
     current_version: int | None
     added: list[int]  # tags the current version does not have
     missing: list[int]  # tags of the current version the live map does not have
@@ -99,6 +100,7 @@ def live_map_info(topside: Topside, vehicle: str, live: LiveMapReceived) -> Live
         moved.sort(key=lambda m: -m.moved_m)
     keyframes = meta.get("keyframes")
     start = meta.get("start_version")
+    anchor = meta.get("anchor")
     return LiveMapInfo(
         vehicle=vehicle,
         received=live.received,
@@ -107,6 +109,7 @@ def live_map_info(topside: Topside, vehicle: str, live: LiveMapReceived) -> Live
         keyframes=keyframes if isinstance(keyframes, int) else None,
         gravity_aligned=tag_map.gravity_aligned,
         start_version=start if isinstance(start, int) else None,
+        anchor=anchor if isinstance(anchor, int) and not isinstance(anchor, bool) else None,
         current_version=None if current is None else current.info.version,
         added=sorted(set(tag_map.ids) - set(base.ids if base else [])),
         missing=sorted(set(base.ids) - set(tag_map.ids)) if base else [],

@@ -15,6 +15,7 @@ again (a moved tag, a bad corner), never a camera's last two or a tag's last one
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from dataclasses import replace
@@ -22,16 +23,22 @@ from typing import Any
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import L, P, X
 
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
 from tagdock.errors import MappingError
-from tagdock.geometry import invert
+from tagdock.geometry import invert, rotation_error
 from tagdock.mapping.assemble import Assembly, assemble, finite
 from tagdock.mapping.config import DEFAULT_CONFIG, MappingConfig, check_prior
 from tagdock.mapping.graph import GraphBuilder, first_line, gauge_factors, poses_from_values
-from tagdock.mapping.initialize import LOCALIZE_INLIER_PX, choose_tag_pose, localize_camera
+from tagdock.mapping.initialize import (
+    LOCALIZE_INLIER_PX,
+    MAPPER_VIEWS_TO_PLACE,
+    choose_tag_pose,
+    localize_camera,
+    pinning_sigma,
+)
 from tagdock.mapping.keyframes import FrameStats, Keyframe, KeyframeSelector, by_id
 from tagdock.mapping.measurements import (
     Measurement,
@@ -41,7 +48,7 @@ from tagdock.mapping.measurements import (
     reprojection_rms,
 )
 from tagdock.mapping.vehicle import IncrementalPriors, VehicleSample, VehicleSamples, anchor_gauge
-from tagdock.tagmap import TagMap
+from tagdock.tagmap import Tag, TagMap
 
 # iSAM2 relinearizes a variable whose update exceeds this (rad / m): 2 mm keeps the
 # incremental map within half a millimetre of the batch one.
@@ -57,6 +64,15 @@ ISAM2_SETTLE_UPDATES = 2
 # placed, and the held views of a tag not placed yet, keep only the newest this many.
 MAX_WAITING_KEYFRAMES = 100
 MAX_HELD_VIEWS = 100
+# A placed tag votes on its pose again after every this many views of it were rejected
+# (it may sit on its wrong IPPE twin); a new pose needs all but a tenth of its kept
+# views and half of its rejected ones to fit it (within reject_px), and a temporary
+# prior of these sigmas (rad, m) carries the estimate there.
+REVOTE_VIEWS = 4
+REVOTE_KEPT_FIT = 0.9
+REVOTE_REJECTED_FIT = 0.5
+REVOTE_PRIOR_SIGMAS = (0.01, 0.001)
+REVOTE_SETTLE_UPDATES = 2
 
 
 class Mapper:
@@ -105,6 +121,8 @@ class Mapper:
         self._cameras: dict[int, np.ndarray] = {}
         self._tags: dict[int, np.ndarray] = {}
         self._held: dict[int, list[tuple[int, TagDetection]]] = {}
+        self._contested: dict[int, list[tuple[int, TagDetection]]] = {}  # rejected views
+        self._revoted: list[dict[str, Any]] = []
         self._measurements: list[Measurement] = []
         self._slots: dict[int, list[int]] = {}  # id(measurement) -> its factors in iSAM2
         self._kept_per_keyframe: Counter[int] = Counter()
@@ -174,8 +192,8 @@ class Mapper:
             seeds = {i: self.prior[i].map_T_tag for i in kf.tags if i in self.prior}
             gauge = gauge_factors(seeds, self.prior)
         else:
-            anchor = min(kf.tags) if self.config.anchor is None else self.config.anchor
-            if anchor not in kf.tags:
+            anchor = self._choose_anchor() if self.config.anchor is None else self.config.anchor
+            if anchor is None or anchor not in kf.tags:
                 return False
             if self.prior is not None:
                 if anchor not in self.prior:
@@ -198,6 +216,29 @@ class Mapper:
         self._update(graph, values)
         self._seeded = True
         return True
+
+    def _choose_anchor(self) -> int | None:
+        """The anchor of a map without a prior: chosen once MAPPER_VIEWS_TO_PLACE
+        keyframes wait (no second tag is placed sooner), the tag with the most
+        unambiguous views among them, then the one whose views pin the camera best
+        (median :func:`~tagdock.mapping.initialize.pinning_sigma`). Until other
+        viewpoints tie the tags together every fix inherits the anchor's error, and a
+        far anchor's is tens of times a near one's; one that leaves the view at once
+        would hold every keyframe back. Batch mapping, with the whole stream to hand,
+        keeps the lowest id."""
+        if self._anchor is None:
+            first = self._waiting[:MAPPER_VIEWS_TO_PLACE]
+            if len(first) < MAPPER_VIEWS_TO_PLACE:
+                return None
+            limit = self.config.max_ambiguity
+
+            def rank(tag_id: int) -> tuple[int, float, int]:
+                views = [kf.tags[tag_id] for kf in first if tag_id in kf.tags]
+                clear = [pinning_sigma(self.camera, d) for d in views if d.ambiguity <= limit]
+                return -len(clear), float(np.median(clear)) if clear else math.inf, tag_id
+
+            self._anchor = min({i for kf in first for i in kf.tags}, key=rank)
+        return self._anchor
 
     def _anchor_seed(
         self, kf: Keyframe, anchor: int
@@ -256,7 +297,7 @@ class Mapper:
                 if fits[i] <= LOCALIZE_INLIER_PX:
                     new.append(Measurement(kf.index, i, d, pick_twin(d, predicted[i])))
                 else:  # a misread or moved tag: left out
-                    self._reject(kf.stamp, i, fits[i])
+                    self._reject(kf.index, i, d, fits[i])
             elif self.prior is not None and i in self.prior:  # surveyed: placed where it is
                 map_T_tag = self.prior[i].map_T_tag
                 self._tags[i] = map_T_tag
@@ -268,6 +309,8 @@ class Mapper:
         for factor in prior_factors:
             graph.add(factor)
         self._add_measurements(graph, values, new)
+        for tag_id in [j for j, views in self._contested.items() if len(views) >= REVOTE_VIEWS]:
+            self._revote(tag_id)
         return True
 
     def _place_tag(
@@ -298,14 +341,19 @@ class Mapper:
             if fit <= LOCALIZE_INLIER_PX:
                 out.append(Measurement(k, tag_id, det, pick_twin(det, T)))
             else:  # outvoted: a misread
-                self._reject(self._keyframes[k].stamp, tag_id, fit)
+                self._reject(k, tag_id, det, fit)
         return out
 
     def _add_measurements(
-        self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, new: list[Measurement]
-    ) -> None:
+        self,
+        graph: gtsam.NonlinearFactorGraph,
+        values: gtsam.Values,
+        new: list[Measurement],
+        check: bool = True,
+    ) -> list[int]:
         """Update with ``graph`` and the measurements' factors (the last block of the
-        graph), then take out the new measurements the estimate shows to be outliers."""
+        graph), then (``check``) take out the new measurements the estimate shows to
+        be outliers. Returns the iSAM2 indices of ``graph``'s own factors."""
         first = graph.size()
         factors = self._builder.measurement_factors(new)
         for factor in factors:
@@ -318,7 +366,77 @@ class Mapper:
             self._kept_per_keyframe[m.keyframe] += 1
             self._kept_per_tag[m.tag] += 1
         self._measurements.extend(new)
-        self._remove_outliers(new)
+        if check:
+            self._remove_outliers(new)
+        return indices[:first]
+
+    def _revote(self, tag_id: int) -> None:
+        """A placed tag whose views keep being rejected may sit on its wrong IPPE twin:
+        its first views, from one place, agreed on it, and every view since that
+        disagrees is taken for an outlier. All its views vote again (the estimate's
+        cameras); a pose other than the estimate that nearly all its kept views and
+        most of the rejected ones fit replaces it: the rejected views that fit go in,
+        and a prior at the new pose for a few updates carries the estimate there
+        (iSAM2 keeps its linearization point otherwise). A moved tag's kept views do
+        not fit its new place, a misread's views no pose: those stay out."""
+        contested = self._contested[tag_id]
+        self._contested[tag_id] = contested[-MAX_HELD_VIEWS:]
+        if self.config.factors == "range":
+            return
+        kept = {m.keyframe: m.detection for m in self._measurements if m.tag == tag_id}
+        rejected = {k: d for k, d in contested if k not in kept}
+        views = {**kept, **rejected}
+        cameras = {k: self._isam.calculateEstimatePose3(X(k)).matrix() for k in views}
+        others = {i: T for i, T in self._tags.items() if i != tag_id}
+        pose = choose_tag_pose(
+            [(cameras[k], d) for k, d in views.items()], self.config.max_ambiguity, True, others
+        )
+        current = self._isam.calculateEstimatePose3(L(tag_id)).matrix()
+        if pose is None or rotation_error(pose, current) < math.radians(10.0):
+            return  # undecided, or the estimate: the rejected views are outliers to it
+        fits = dict(
+            zip(
+                views,
+                reprojection_rms(
+                    self.camera, [invert(cameras[k]) @ pose for k in views], list(views.values())
+                ),
+                strict=True,
+            )
+        )
+        limit = self.config.reject_px
+        if (
+            np.mean([fits[k] <= limit for k in kept]) < REVOTE_KEPT_FIT
+            or np.mean([fits[k] <= limit for k in rejected]) < REVOTE_REJECTED_FIT
+        ):
+            return
+        graph = gtsam.NonlinearFactorGraph()
+        rotation, position = REVOTE_PRIOR_SIGMAS
+        noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([rotation] * 3 + [position] * 3))
+        graph.add(gtsam.PriorFactorPose3(L(tag_id), gtsam.Pose3(pose), noise))
+        if self.config.factors == "corners":
+            size = next(iter(views.values())).size
+            point_noise = gtsam.noiseModel.Isotropic.Sigma(3, position)
+            for n, corner in enumerate(Tag(tag_id, size, pose).corners_map()):
+                graph.add(gtsam.PriorFactorPoint3(P(4 * tag_id + n), corner, point_noise))
+        new = [
+            Measurement(k, tag_id, d, pick_twin(d, invert(cameras[k]) @ pose))
+            for k, d in rejected.items()
+            if fits[k] <= limit
+        ]
+        priors = self._add_measurements(graph, gtsam.Values(), new, check=False)
+        for _ in range(REVOTE_SETTLE_UPDATES):
+            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), relinearize=True)
+        self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), priors, relinearize=True)
+        self._tags[tag_id] = self._isam.calculateEstimatePose3(L(tag_id)).matrix()
+        self._contested[tag_id] = []
+        self._revoted.append(
+            {
+                "tag": tag_id,
+                "stamp": self._keyframes[max(views)].stamp,
+                "turned_deg": round(math.degrees(rotation_error(pose, current)), 2),
+                "views_taken_in": len(new),
+            }
+        )
 
     def _remove_outliers(self, new: list[Measurement]) -> None:
         """Take out the new measurements reprojecting worse than ``reject_px`` at the
@@ -345,25 +463,37 @@ class Mapper:
             self._kept_per_tag[m.tag] -= 1
             removed.extend(self._slots.pop(id(m)))
             outliers.add(id(m))
-            self._reject(self._keyframes[m.keyframe].stamp, m.tag, error)
+            self._reject(m.keyframe, m.tag, m.detection, error)
         if removed:
             self._measurements = [m for m in self._measurements if id(m) not in outliers]
             self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), removed)
 
-    def _reject(self, stamp: float, tag_id: int, reprojection_px: float) -> None:
+    def _reject(
+        self, keyframe: int, tag_id: int, detection: TagDetection, reprojection_px: float
+    ) -> None:
+        """A view left out of the graph; kept as contested when its tag could be on
+        its wrong twin (one the Mapper placed: not the anchor, not a surveyed one)."""
         self._rejected.append(
-            {"stamp": stamp, "tag": tag_id, "reprojection_px": finite(reprojection_px)}
+            {
+                "stamp": self._keyframes[keyframe].stamp,
+                "tag": tag_id,
+                "reprojection_px": finite(reprojection_px),
+            }
         )
+        surveyed = self.prior is not None and tag_id in self.prior
+        if tag_id in self._tags and tag_id != self._anchor and not surveyed:
+            self._contested.setdefault(tag_id, []).append((keyframe, detection))
 
     def _update(
         self,
         graph: gtsam.NonlinearFactorGraph,
         values: gtsam.Values,
         remove: list[int] | None = None,
+        relinearize: bool = False,
     ) -> gtsam.ISAM2Result:
         t0, c0 = time.perf_counter(), time.process_time()
         try:
-            result = self._isam.update(graph, values, remove or [])
+            result = self._isam.update(graph, values, remove or [], force_relinearize=relinearize)
         except RuntimeError as exc:
             raise MappingError(f"iSAM2 update failed: {first_line(exc)}") from None
         self._update_s.append(time.perf_counter() - t0)
@@ -388,9 +518,19 @@ class Mapper:
         return sorted(self._tags)
 
     @property
+    def anchor(self) -> int | None:
+        """The tag that holds the frame (None with a prior map, which holds it)."""
+        return self._anchor if self._seeded else None
+
+    @property
     def keyframes_integrated(self) -> int:
         """Keyframes whose camera is in the graph."""
         return len(self._cameras)
+
+    @property
+    def revotes(self) -> int:
+        """Tags turned to another pose by a second vote of their views so far."""
+        return len(self._revoted)
 
     @property
     def rejections(self) -> int:
@@ -467,6 +607,7 @@ class Mapper:
             "dropped_waiting_keyframes": self._dropped_waiting,
             "held_tags": sorted(self._held),
             "rejected": list(self._rejected),
+            "revoted": list(self._revoted),
             "vehicle_priors": priors,
             "timings": {
                 "updates": len(self._update_s),

@@ -20,16 +20,43 @@ from tagdock.geometry import invert, rvec_tvec_to_transform, transform_to_rvec_t
 from tagdock.mapping.config import MappingConfig
 from tagdock.mapping.keyframes import Keyframe
 from tagdock.mapping.measurements import Poses
-from tagdock.tagmap import Tag
+from tagdock.tagmap import Tag, tag_object_points
 
 # The clearest views of a new tag vote for its pose, at most this many.
 MAX_VOTING_VIEWS = 40
-# The Mapper places a new tag once this many keyframes saw it (they vote on its twin).
+# The Mapper places a new tag once this many keyframes saw it (they vote on its twin),
+# and once the winning twin leads its rival by this much of the vote (an unambiguous
+# view counts 2, an ambiguous one 1 for each twin).
 MAPPER_VIEWS_TO_PLACE = 4
+TWIN_MARGIN = 2.0
 # A placed tag reprojecting worse than this is not used to refine a camera, and
 # costs at most the cap when the IPPE twins compete.
 LOCALIZE_INLIER_PX = 20.0
 LOCALIZE_CAP_PX = 50.0
+
+
+def pinning_sigma(camera: CameraModel, detection: TagDetection) -> float:
+    """How well a tag's own four corners pin the camera in the tag's frame: the
+    camera position's sigma (m, square root of the covariance's trace) from the
+    corners' Jacobian at the chosen IPPE pose, with the detector's corner sigma
+    (1 px when unknown). A frame anchored on a tag inherits this error until other
+    viewpoints tie the tags together, and it grows as the cube of the range: an
+    incremental map picks its anchor by it."""
+    R, t = detection.camera_T_tag[:3, :3], detection.camera_T_tag[:3, 3]
+    points = tag_object_points(detection.size) @ R.T + t  # (4, 3) in the camera frame
+    _, d_point = camera.project_with_jacobian(points)  # (4, 2, 3)
+    skew = np.zeros((4, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -points[:, 2], points[:, 1], -points[:, 0]
+    skew -= np.swapaxes(skew, 1, 2)
+    # d(point)/d(xi) for camera_T_tag <- Exp(xi) camera_T_tag, xi = (rotation, translation)
+    d_xi = np.concatenate([-skew, np.broadcast_to(np.eye(3), (4, 3, 3))], axis=2)
+    J = np.einsum("nij,njk->nik", d_point, d_xi).reshape(8, 6)
+    sigma = detection.corner_sigma_px or 1.0
+    H = J.T @ J / sigma**2
+    if np.linalg.cond(H) > 1e14:
+        return math.inf
+    # the camera's position in the tag frame moves by -R^T v: its trace is v's
+    return math.sqrt(max(float(np.trace(np.linalg.inv(H)[3:, 3:])), 0.0))
 
 
 def localize_camera(
@@ -143,8 +170,15 @@ def choose_tag_pose(
         if not np.isfinite(score).any():
             return None
     best = int(np.argmax(score))
-    if need_support and supported[best].sum() < 2:  # no two views agree yet
-        return None
+    if need_support:
+        if supported[best].sum() < 2:  # no two views agree yet
+            return None
+        # nor while a rival (the other twin) is within one clear view's vote: a tied
+        # vote falls to noise, and a tag placed on its wrong twin stays there (its
+        # later views are taken for outliers to it)
+        rivals = score[~close[best] & np.isfinite(score)]
+        if rivals.size and score[best] - rivals.max() < TWIN_MARGIN:
+            return None
     return poses[best]
 
 

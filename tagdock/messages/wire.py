@@ -231,6 +231,8 @@ class LiveMapState(Message):
     gravity_aligned: bool = False
     vehicle_priors: str | None = None  # "on", or why they are off
     rejected: int = Field(0, ge=0)  # detections left out of the map as outliers
+    anchor: int | None = None  # the tag that holds the live map's frame
+    revoted: int = Field(0, ge=0)  # tags turned off a wrong IPPE twin by a second vote
     update_p95_ms: float | None = None  # wall clock (the mapping process runs at nice 10)
     update_cpu_p95_ms: float | None = None
     corrections: int = Field(0, ge=0)  # updates that moved the pose past --live-map-reset-m

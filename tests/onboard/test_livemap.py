@@ -86,8 +86,8 @@ def test_keyframes_become_the_batch_map_and_the_anchor_holds_the_frame(corner, t
     assert all(final[j].covariance is not None for j in final.ids)
     info = final.extra["live_map"]
     assert info["start"] == "none" and info["vehicle"] == "rov"
-    # the anchor (the first keyframe's lowest id) stays the identity: no frame jumps
-    anchor = min(d.id for d in next(t for _, t in frames if len(t) >= 2))
+    # the anchor (the map says which) stays the identity: no frame jumps
+    anchor = info["anchor"]
     for snapshot in snapshots:
         np.testing.assert_allclose(snapshot.tag_map[anchor].map_T_tag, np.eye(4), atol=1e-5)
     # maps that placed a tag come at once, the published ones with their JSON; every

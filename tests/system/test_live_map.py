@@ -16,6 +16,7 @@ import json
 import logging
 import math
 import socket
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -58,8 +59,10 @@ def listener():
 
 @pytest.fixture(scope="module")
 def one_pass(sim_dataset) -> Path:
-    """One pass of the tank_corner path: 200 frames at 640x480, 10 fps."""
-    return sim_dataset("tank_corner", 200, seed=1)
+    """One pass of the tank_corner path: 200 frames at 640x480, 10 fps. In this one
+    (seed 3) the lowest id in the first frames is a tag 2.9 m away: a frame anchored
+    on it put the first fixes 10-16 cm off (34 mm RMSE over the pass)."""
+    return sim_dataset("tank_corner", 200, seed=3)
 
 
 def tilt_deg(truth_T_estimate: np.ndarray) -> float:
@@ -87,7 +90,7 @@ def test_cold_start_on_one_pass_of_the_tank_corner(one_pass, listener, tmp_path)
     pair = min(f for f, n in seen.items() if n >= 2)
     with_tags = [p for p in poses if p.frame >= pair and seen[p.frame] > 0]
     fixes = [p for p in with_tags if p.status == "fix"]
-    # measured: 193-197 of 200 (the first frames wait for the first map)
+    # measured: 195 of 200 (the first frames wait for the first map)
     assert len(fixes) >= 0.95 * len(with_tags), [(p.frame, p.reason) for p in poses[:12]]
 
     # the live map after one pass, against the truth and against the batch map
@@ -96,20 +99,19 @@ def test_cold_start_on_one_pass_of_the_tank_corner(one_pass, listener, tmp_path)
     acc = map_error(final, ds.map_gt)
     batch = map_error(build_map(dataset_frames(ds), ds.camera).tag_map, ds.map_gt)
     assert acc.missing == []
-    # measured: 0.62-0.91 mm, the batch map 0.68 mm
+    # measured: 0.35 mm, the batch map 0.27 mm
     assert acc.position_mean < 0.005 and acc.position_mean < 2 * batch.position_mean
     assert all(final[j].covariance is not None for j in final.ids)
     # the anchor holds the frame through every re-optimization
-    anchor = next(j for j in final.ids if np.allclose(final[j].map_T_tag, np.eye(4), atol=1e-6))
+    anchor = final.extra["live_map"]["anchor"]
     for m in listener.live_maps:
         np.testing.assert_allclose(m[anchor].map_T_tag, np.eye(4), atol=1e-5)
-    # poses after one rigid alignment: measured 5.2-7.9 mm over the pass in four runs
-    # (10-39 mm in its first 1.3 s: single-tag fixes on the anchor alone, then a map of
-    # four keyframes from one place), 1.7-3.2 mm after the first two seconds
+    # poses after one rigid alignment, the issue's 5 mm: measured 1.0 mm over the pass
+    # (0.97 mm after the first 20 fixes); anchored on the lowest id, 34 mm (12.5 mm)
     estimate = [(p.stamp, p.map_T_camera()) for p in fixes]
     aligned = trajectory_error(estimate, ds.groundtruth)
-    assert aligned.position_rmse < 0.010
-    assert trajectory_error(estimate[20:], ds.groundtruth).position_rmse < 0.005
+    assert aligned.position_rmse < 0.005
+    assert trajectory_error(estimate[20:], ds.groundtruth).position_rmse < 0.003
     # the fixes' covariances take in the young map's: measured, the first fixes' 12-15 mm
     # errors have sigmas of 7-10 mm (1.5-2 mm while maps came without the tags')
     sigma = np.array([math.sqrt(np.trace(np.asarray(p.covariance)[3:, 3:])) for p in fixes])
@@ -136,13 +138,17 @@ def test_cold_start_on_one_pass_of_the_tank_corner(one_pass, listener, tmp_path)
 
 
 def steady_dataset(out: Path, frames: int = 48) -> tuple[Path, np.ndarray]:
-    """The tank corner seen from a camera that keeps its orientation (looking at the
-    corner, 20 degrees down) while it slides sideways at one height: the autopilot's
-    attitude and depth stay the same. Returns the folder and map_T_camera's rotation."""
+    """The tank corner's walls (its floor tags taken out, so that every tag's frame,
+    the anchor's too, is 90 degrees off gravity) seen from a camera that keeps its
+    orientation (looking at the corner, 20 degrees down) while it slides sideways at
+    one height: the autopilot's attitude and depth stay the same. Returns the folder
+    and map_T_camera's rotation."""
     from tagdock.sim import get_scene, render
     from tagdock.sim.trajectory import look_at
 
     scene = get_scene("tank_corner")
+    walls = {i: t for i, t in scene.tag_map.tags.items() if abs(t.map_T_tag[2, 2]) < 0.5}
+    scene = replace(scene, tag_map=replace(scene.tag_map, tags=walls))
     centre, target = np.array([2.3, 2.3, 1.2]), np.array([0.75, 0.75, 0.45])
     R = look_at(centre, target)[:3, :3]
     side = np.cross(R[:, 2], [0.0, 0.0, 1.0])
@@ -186,8 +192,7 @@ def test_attitude_makes_the_live_map_gravity_aligned_and_corrections_step_reset_
     acc = map_error(final, ds.map_gt)
     assert final.gravity_aligned and len(acc.ids) >= 8
     assert tilt_deg(acc.truth_T_estimate) < 0.5  # measured 0.05; the anchor's frame: 90
-    anchor = min(final.ids)
-    assert tilt_deg(ds.map_gt[anchor].map_T_tag) > 45
+    assert tilt_deg(ds.map_gt[final.extra["live_map"]["anchor"]].map_T_tag) > 45
     status = [s for s in listener.status if s.live_map is not None][-1]
     assert status.live_map.vehicle_priors == "on" and status.live_map.gravity_aligned
     vpe = fake.of_type("VISION_POSITION_ESTIMATE")

@@ -30,6 +30,7 @@ def test_the_operator_sees_and_adopts_the_live_map(browser, server, vehicle):
             timeout=10_000,
         )
         assert "gravity-aligned" in page.get_by_test_id("live-tags").inner_text()
+        assert "anchored on tag 0" in page.get_by_test_id("live-start").inner_text()
         diff = page.get_by_test_id("live-diff").inner_text()
         assert diff.startswith("v1:") and "new 5" in diff and "4.0 mm" in diff
         page.get_by_test_id("adopt-live-map").click()

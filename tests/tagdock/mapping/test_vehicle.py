@@ -89,6 +89,11 @@ def denser_chain():
 
 
 def _incremental(frames, config, **kwargs) -> Mapper:
+    """The Mapper over ``frames``; without a prior map anchored on the sloped tag 0,
+    as batch mapping is (left to itself it would anchor on the tag that pins its
+    first cameras best), so that the frame without priors is a tilted one."""
+    if kwargs.get("prior") is None:
+        config = replace(config, anchor=0)
     mapper = Mapper(CAMERA, config, **kwargs)
     for stamp, tags in frames:
         mapper.add_frame(stamp, tags)
@@ -152,7 +157,7 @@ def test_incremental_priors_refuse_a_wrong_mount_and_say_why_they_are_off(denser
     assert vp["state"] == "on" and vp["attitude_factors"] > 50 and vp["depth_factors"] > 50
     assert on.current_map().gravity_aligned
     # a frame's own sample (what the agent hands over) takes the place of the lookup
-    frame_samples = Mapper(CAMERA, config)
+    frame_samples = Mapper(CAMERA, replace(config, anchor=0))
     for stamp, tags in frames:
         frame_samples.add_frame(stamp, tags, vehicle.at(stamp, config.vehicle_max_dt))
     a, b = frame_samples.current_map(), _incremental(frames, config, vehicle=vehicle).current_map()

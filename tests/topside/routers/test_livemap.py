@@ -25,7 +25,13 @@ def live_map(shift_m: float = 0.002) -> bytes:
     data["tags"][0]["position"] = [shift_m, 0.0, 0.0]
     data["tags"].append({**data["tags"][0], "id": 5, "position": [1.0, 0.0, 0.0]})
     data["gravity_aligned"] = True
-    data["live_map"] = {"vehicle": "rov", "start": "none", "start_version": None, "keyframes": 42}
+    data["live_map"] = {
+        "vehicle": "rov",
+        "start": "none",
+        "start_version": None,
+        "keyframes": 42,
+        "anchor": 0,
+    }
     return json.dumps(data).encode()
 
 
@@ -44,6 +50,7 @@ def test_the_live_map_is_served_as_received_beside_the_current_version(server, v
     info = client.get("/api/live_map/info").json()
     assert info["tags"] == 3 and info["keyframes"] == 42 and info["gravity_aligned"]
     assert info["current_version"] == version and info["start_version"] is None
+    assert info["anchor"] == 0
     assert info["added"] == [5] and info["missing"] == []
     assert info["moved"][0]["id"] == 0 and abs(info["moved_max_m"] - 0.002) < 1e-9
     assert client.get("/api/live_map", params={"vehicle": "other"}).status_code == 404
