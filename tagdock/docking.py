@@ -39,10 +39,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from tagdock.errors import MessageError
-from tagdock.geometry import make_transform, rotation_angle
+from tagdock.geometry import make_transform, rotation_angle, rotation_vector, rvec_tvec_to_transform
 from tagdock.messages import CommandMsg
 from tagdock.mission import (
     DockError,
@@ -108,11 +107,11 @@ def _move_toward(
     distance = float(np.linalg.norm(delta))
     if distance > max_step:
         delta *= max_step / distance
-    rotvec = Rotation.from_matrix(current[:3, :3].T @ target[:3, :3]).as_rotvec()
+    rotvec = rotation_vector(current[:3, :3].T @ target[:3, :3])
     angle = float(np.linalg.norm(rotvec))
     if angle > max_turn:
         rotvec *= max_turn / angle
-    R = current[:3, :3] @ Rotation.from_rotvec(rotvec).as_matrix()
+    R = current[:3, :3] @ rvec_tvec_to_transform(rotvec, np.zeros(3))[:3, :3]
     return make_transform(R, current[:3, 3] + delta)
 
 

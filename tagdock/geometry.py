@@ -4,7 +4,7 @@ Conventions, stated once:
 
 - A transform ``a_T_b`` is a 4x4 float64 matrix that maps coordinates in frame
   ``b`` to frame ``a``: ``p_a = a_T_b @ [p_b, 1]``.
-- Quaternions are ``[x, y, z, w]`` (scipy's and TUM's order) everywhere in
+- Quaternions are ``[x, y, z, w]`` (TUM's and scipy's order) everywhere in
   tagdock; the name of every quaternion variable ends in ``_xyzw``.
 - OpenCV's ``rvec, tvec`` from ``solvePnP`` are ``camera_T_object``.
 - GTSAM's Pose3 tangent order is (rx, ry, rz, tx, ty, tz).
@@ -12,7 +12,9 @@ Conventions, stated once:
 A rotation vector becomes a matrix by ``cv2.Rodrigues``, in one place
 (:func:`rvec_tvec_to_transform`, also behind :func:`se3_exp`): for one pose it is
 about ten times faster than scipy's ``Rotation``, and the detector and the
-localizer convert several per frame.
+localizer convert several per frame. The way back, :func:`rotation_vector`, is
+numpy's. Nothing here imports scipy: its ``spatial.transform`` alone costs a
+process about 40 MB, and the agent and its mapping process import this module.
 """
 
 from __future__ import annotations
@@ -21,7 +23,6 @@ import math
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from tagdock.errors import GeometryError
 
@@ -61,7 +62,14 @@ def quaternion_xyzw_to_matrix(quaternion_xyzw: np.ndarray) -> np.ndarray:
     norm = float(np.linalg.norm(q))
     if norm < 1e-9:
         raise GeometryError("quaternion_xyzw has zero norm")
-    return Rotation.from_quat(q / norm).as_matrix()
+    x, y, z, w = (q / norm).tolist()
+    return np.array(
+        [
+            [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+            [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+            [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quaternion_xyzw(rotation: np.ndarray) -> np.ndarray:
@@ -109,9 +117,39 @@ def rvec_tvec_to_transform(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
 
 def transform_to_rvec_tvec(camera_T_object: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV's ``(rvec, tvec)``, each shape (3, 1), of ``camera_T_object``
-    (scipy: exact near a half turn, where ``cv2.Rodrigues`` is off by 1e-7)."""
-    rvec = Rotation.from_matrix(camera_T_object[:3, :3]).as_rotvec().reshape(3, 1)
+    (:func:`rotation_vector`: exact near a half turn, where ``cv2.Rodrigues`` is off
+    by 1e-7)."""
+    rvec = rotation_vector(camera_T_object[:3, :3]).reshape(3, 1)
     return rvec, camera_T_object[:3, 3].reshape(3, 1).copy()
+
+
+def rotation_vector(rotation: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis times angle in [0, pi], shape (3,)) of a rotation
+    matrix: from its skew part, or near a half turn (where that part vanishes) from
+    its symmetric part, the sign taken from the skew part."""
+    R = np.asarray(rotation, dtype=float)[:3, :3]
+    v = 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    angle = rotation_angle(R)
+    if angle < 1e-8:
+        return v  # sin(angle) = angle to first order
+    if math.pi - angle > 1e-3:
+        return v * (angle / math.sin(angle))
+    cos = math.cos(angle)
+    B = (0.5 * (R + R.T) - cos * np.eye(3)) / (1.0 - cos)  # the axis's a a^T
+    i = int(np.argmax(np.diag(B)))
+    axis = B[:, i] / math.sqrt(max(B[i, i], 1e-300))
+    axis /= np.linalg.norm(axis)
+    if axis @ v < 0:
+        axis = -axis
+    return axis * angle
+
+
+def rotation_mean(rotations: np.ndarray) -> np.ndarray:
+    """The chordal mean (3x3) of rotations (N, 3, 3): their average projected back
+    onto the rotations (the nearest in the Frobenius norm)."""
+    U, _, Vt = np.linalg.svd(np.mean(np.asarray(rotations, dtype=float), axis=0))
+    D = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(U @ Vt)))])
+    return U @ D @ Vt
 
 
 def rotation_angle(rotation: np.ndarray) -> float:

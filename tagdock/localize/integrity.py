@@ -29,9 +29,9 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2, norm
 
 from tagdock.localize.result import ProtectionLevel
+from tagdock.stats import chi2_isf, normal_isf
 
 MAX_CONDITION = 1e12  # a solution without tag k that is not determined: that tag is unmonitored
 
@@ -41,7 +41,7 @@ def multipliers(probability_of_exceeding: float) -> tuple[float, float]:
     """(horizontal, vertical) sigma multipliers for a bound exceeded with at most
     ``probability_of_exceeding``."""
     p = probability_of_exceeding
-    return math.sqrt(float(chi2.isf(p, 2))), float(norm.isf(p / 2))
+    return math.sqrt(chi2_isf(p, 2)), normal_isf(p / 2)
 
 
 def _bounds(position_cov_map: np.ndarray, k_h: float, k_v: float) -> tuple[float, float]:

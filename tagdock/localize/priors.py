@@ -35,11 +35,11 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from tagdock.errors import LocalizationError
 from tagdock.geometry import invert, skew
 from tagdock.localize.config import LocalizerConfig
+from tagdock.stats import chi2_isf
 from tagdock.tagmap import TagMap
 
 
@@ -223,7 +223,7 @@ class FramePriors:
         return np.concatenate([p[0] for p in parts]), np.vstack([p[1] for p in parts])
 
     def gate(self, probability: float) -> float:
-        return float(chi2.isf(probability, max(self.dof, 1)))
+        return chi2_isf(probability, max(self.dof, 1))
 
 
 # --- the depth offset ----------------------------------------------------------------------

@@ -12,10 +12,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
-from tagdock.geometry import make_transform
+from tagdock.geometry import make_transform, rotation_mean
 from tagdock.localize.config import LocalizerConfig
 from tagdock.localize.covariance import range_position_covariance, trilateration_covariance
 from tagdock.localize.noise import tag_sigmas
@@ -61,6 +59,8 @@ def trilaterate(
     def residuals(p: np.ndarray) -> np.ndarray:
         return (np.linalg.norm(centres - p, axis=1) - ranges) / sigmas
 
+    from scipy.optimize import least_squares  # here: only this method needs scipy
+
     solution = least_squares(residuals, start, method="lm")
     position = solution.x
     if not np.all(np.isfinite(position)):
@@ -71,7 +71,7 @@ def trilaterate(
 
     # twins[0] = map_T_tag @ inv(camera_T_tag) of the chosen IPPE solution
     map_R_cameras = [o.twins[0][:3, :3] for o in observations]
-    map_R_camera = Rotation.from_matrix(np.stack(map_R_cameras)).mean().as_matrix()
+    map_R_camera = rotation_mean(np.stack(map_R_cameras))
     map_T_camera = make_transform(map_R_camera, position)
 
     points_map = np.concatenate([o.corners_map for o in observations])

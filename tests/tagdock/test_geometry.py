@@ -15,6 +15,8 @@ from tagdock.geometry import (
     pose_to_transform,
     quaternion_xyzw_to_matrix,
     rotation_error,
+    rotation_mean,
+    rotation_vector,
     rvec_tvec_to_transform,
     se3_exp,
     transform_points,
@@ -121,3 +123,25 @@ def test_rotation_between_identical_and_opposite_vectors(a):
     half_turn = rotation_between(a, -a)
     np.testing.assert_allclose(half_turn @ a, -a, atol=1e-12)
     assert rotation_error(np.eye(3), half_turn) == pytest.approx(np.pi)
+
+
+@given(st.tuples(finite, finite, finite).filter(lambda v: np.linalg.norm(v) > 1e-6))
+def test_rotation_vectors_match_scipys_up_to_a_half_turn(axis):
+    """numpy's log map (the runtime imports no scipy) against scipy's, at random
+    angles and within 1e-12 rad of a half turn, where the skew part vanishes."""
+    axis = np.array(axis) / np.linalg.norm(axis)
+    for angle in (1e-9, 0.3, 2.0, np.pi - 1e-3, np.pi - 1e-7, np.pi - 1e-12):
+        R = Rotation.from_rotvec(axis * angle)
+        np.testing.assert_allclose(
+            rotation_vector(R.as_matrix()), R.as_rotvec(), atol=1e-11, err_msg=str(angle)
+        )
+    assert np.allclose(rotation_vector(np.eye(3)), 0.0)
+
+
+def test_rotation_mean_is_scipys_chordal_mean():
+    rng = np.random.default_rng(3)
+    spread = Rotation.from_rotvec(rng.normal(0.0, 0.05, (12, 3))) * Rotation.from_rotvec(
+        [1, 2, 0.5]
+    )
+    ours = Rotation.from_matrix(rotation_mean(spread.as_matrix()))
+    assert (ours.inv() * spread.mean()).magnitude() < 1e-9
