@@ -38,7 +38,6 @@ import math
 
 import numpy as np
 
-from tagdock.geometry import skew
 from tagdock.localize.config import LocalizerConfig
 from tagdock.localize.observations import Observation
 from tagdock.localize.projection import Reprojection
@@ -107,23 +106,34 @@ def whiteners(
     """Per tag, the 8x8 matrix ``L^-1`` with ``L L^T`` the covariance of its eight
     corner coordinates (u0, v0, ... u3, v3): isotropic corner noise plus the map
     tag's pose covariance projected through the camera at ``map_T_camera``.
-    Whitened residuals ``L^-1 r`` have unit variance."""
+    Whitened residuals ``L^-1 r`` have unit variance. All tags at once (a live map
+    gives every tag a covariance, and a loop over them cost 1.6 ms a frame)."""
     sigmas = tag_sigmas(observations, config)
-    out = np.empty((len(observations), 8, 8))
-    camera_R_map = map_T_camera[:3, :3].T
-    for k, o in enumerate(observations):
-        covariance = np.eye(8) * sigmas[k] ** 2
-        tag_cov = getattr(o, "tag_covariance", None)
-        if tag_cov is not None:
-            p_c = (o.corners_map - map_T_camera[:3, 3]) @ map_T_camera[:3, :3]
-            if np.all(p_c[:, 2] > 0):
-                _, d_px = reprojection.project_jacobian(p_c)
-                corners_tag = (o.corners_map - o.centre_map) @ o.map_R_tag
-                J = np.empty((4, 2, 6))
-                for i, c in enumerate(corners_tag):
-                    d_map = o.map_R_tag @ np.hstack([-skew(c), np.eye(3)])
-                    J[i] = d_px[i] @ camera_R_map @ d_map
-                J = J.reshape(8, 6)
-                covariance = covariance + J @ tag_cov @ J.T
-        out[k] = np.linalg.inv(np.linalg.cholesky(covariance))
-    return out
+    covariance = np.eye(8)[None] * (sigmas**2)[:, None, None]
+    mapped = [k for k, o in enumerate(observations) if o.tag_covariance is not None]
+    if mapped:
+        corners_map = np.stack([observations[k].corners_map for k in mapped])  # (m, 4, 3)
+        p_c = (corners_map - map_T_camera[:3, 3]) @ map_T_camera[:3, :3]
+        front = np.all(p_c[..., 2] > 0, axis=1)  # a tag partly behind the camera: none
+        index = np.asarray(mapped)[front]
+        if len(index):
+            _, d_px = reprojection.project_jacobian(p_c[front].reshape(-1, 3))
+            map_R_tag = np.stack([observations[k].map_R_tag for k in index])  # (m, 3, 3)
+            centres = np.stack([observations[k].centre_map for k in index])
+            corners_tag = (corners_map[front] - centres[:, None]) @ map_R_tag  # (m, 4, 3)
+            # d px / d (tag rotation, translation): d_px R_cm R_mt [-[c]x, I] per corner
+            B = d_px.reshape(-1, 4, 2, 3) @ map_T_camera[:3, :3].T @ map_R_tag[:, None]
+            x, y, z = np.moveaxis(corners_tag, -1, 0)
+            zero = np.zeros_like(x)
+            cross = np.stack(
+                [
+                    np.stack([zero, -z, y], -1),
+                    np.stack([z, zero, -x], -1),
+                    np.stack([-y, x, zero], -1),
+                ],
+                axis=-2,
+            )  # (m, 4, 3, 3): [c]x
+            J = np.concatenate([-(B @ cross), B], axis=-1).reshape(-1, 8, 6)
+            tag_cov = np.stack([observations[k].tag_covariance for k in index])
+            covariance[index] += J @ tag_cov @ np.swapaxes(J, 1, 2)
+    return np.linalg.inv(np.linalg.cholesky(covariance))
