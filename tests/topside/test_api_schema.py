@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 import schemathesis
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, given, settings
 from schemathesis.checks import not_a_server_error
 
 from tests.topside.support import topside_process
@@ -56,23 +56,30 @@ def _openapi() -> dict:
     return create_app(TopsideSettings(zenoh=False, viewer=False)).openapi()
 
 
-# schemathesis.pytest.from_fixture fails under pytest 9 (it reads Function._nodeid).
+# schemathesis.pytest.from_fixture fails under pytest 9 (it reads Function._nodeid),
+# and schema.parametrize() gives every operation the same node id, so that pytest-xdist
+# ran one of them: one pytest parameter per operation, its cases drawn by Hypothesis.
 schema = schemathesis.openapi.from_dict(_openapi()).exclude(path="/api/events")
+OPERATIONS = [result.ok() for result in schema.get_all_operations()]
 
 
-@schema.parametrize()
-@settings(
-    max_examples=int(os.environ.get("TAGDOCK_SCHEMA_EXAMPLES", "12")),
-    deadline=None,
-    suppress_health_check=list(HealthCheck),
-)
-def test_no_operation_answers_with_a_server_error(case, topside):
-    response = case.call(base_url=topside, timeout=20)
-    case.validate_response(response, checks=[not_a_server_error])
-    content_type = (response.headers.get("content-type") or [""])[0]  # header lists
-    if response.status_code >= 400 and content_type.startswith("application/json"):
-        body = response.json()
-        assert isinstance(body, dict) and "detail" in body, body
+@pytest.mark.parametrize("operation", OPERATIONS, ids=[op.label for op in OPERATIONS])
+def test_no_operation_answers_with_a_server_error(operation, topside):
+    @given(case=operation.as_strategy())
+    @settings(
+        max_examples=int(os.environ.get("TAGDOCK_SCHEMA_EXAMPLES", "12")),
+        deadline=None,
+        suppress_health_check=list(HealthCheck),
+    )
+    def check(case) -> None:
+        response = case.call(base_url=topside, timeout=20)
+        case.validate_response(response, checks=[not_a_server_error])
+        content_type = (response.headers.get("content-type") or [""])[0]  # header lists
+        if response.status_code >= 400 and content_type.startswith("application/json"):
+            body = response.json()
+            assert isinstance(body, dict) and "detail" in body, body
+
+    check()
 
 
 @pytest.mark.parametrize("method", ["GET", "POST"])
