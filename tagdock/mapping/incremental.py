@@ -122,6 +122,7 @@ class Mapper:
         self._tags: dict[int, np.ndarray] = {}
         self._held: dict[int, list[tuple[int, TagDetection]]] = {}
         self._contested: dict[int, list[tuple[int, TagDetection]]] = {}  # rejected views
+        self._rejected_since_vote: Counter[int] = Counter()
         self._revoted: list[dict[str, Any]] = []
         self._measurements: list[Measurement] = []
         self._slots: dict[int, list[int]] = {}  # id(measurement) -> its factors in iSAM2
@@ -309,8 +310,9 @@ class Mapper:
         for factor in prior_factors:
             graph.add(factor)
         self._add_measurements(graph, values, new)
-        for tag_id in [j for j, views in self._contested.items() if len(views) >= REVOTE_VIEWS]:
-            self._revote(tag_id)
+        for tag_id, count in list(self._rejected_since_vote.items()):
+            if count >= REVOTE_VIEWS:
+                self._revote(tag_id)
         return True
 
     def _place_tag(
@@ -379,8 +381,8 @@ class Mapper:
         and a prior at the new pose for a few updates carries the estimate there
         (iSAM2 keeps its linearization point otherwise). A moved tag's kept views do
         not fit its new place, a misread's views no pose: those stay out."""
-        contested = self._contested[tag_id]
-        self._contested[tag_id] = contested[-MAX_HELD_VIEWS:]
+        self._rejected_since_vote.pop(tag_id, None)
+        contested = self._contested[tag_id] = self._contested[tag_id][-MAX_HELD_VIEWS:]
         if self.config.factors == "range":
             return
         kept = {m.keyframe: m.detection for m in self._measurements if m.tag == tag_id}
@@ -483,6 +485,7 @@ class Mapper:
         surveyed = self.prior is not None and tag_id in self.prior
         if tag_id in self._tags and tag_id != self._anchor and not surveyed:
             self._contested.setdefault(tag_id, []).append((keyframe, detection))
+            self._rejected_since_vote[tag_id] += 1
 
     def _update(
         self,
