@@ -57,6 +57,7 @@ def protection_level(
     extra_J: np.ndarray,
     inflation: float,
     shared: np.ndarray | None,
+    common: np.ndarray | None,
     risk: float,
     fault_probability: float,
 ) -> ProtectionLevel:
@@ -68,6 +69,8 @@ def protection_level(
     factor the covariance was scaled by for its residual; ``shared`` (6,): the
     frame-wide corner bias's effect on the pose already in ``covariance`` (its
     ``outer(shared, shared)`` term is added to every hypothesis too), or None;
+    ``common`` (6x6): the map error shared by the tags, already in ``covariance`` and
+    added to every hypothesis too (no subset of the tags is free of it), or None;
     ``risk``: the probability the bound may be exceeded; ``fault_probability``: a
     tag's prior probability of being wrong."""
     R = map_T_camera[:3, :3]
@@ -86,6 +89,8 @@ def protection_level(
         C_k = inflation * H_k_inv
         if shared is not None:
             C_k = C_k + np.outer(shared, shared)
+        if common is not None:
+            C_k = C_k + common
         separation = R @ delta[3:]
         h_k, v_k = _bounds(R @ C_k[3:, 3:] @ R.T, k_h, k_v)
         horizontal = max(horizontal, float(np.linalg.norm(separation[:2])) + h_k)

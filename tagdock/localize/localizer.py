@@ -114,7 +114,10 @@ class Localizer:
         if prior is None:
             prior = self.last_map_T_camera
         priors, missing = self._frame_priors(tag_map, vehicle, vehicle_missing)
-        result = self._pnp.solve(observations, rejected, prior, priors)
+        # a live map's tags were placed from a few viewpoints at first: their errors
+        # are shared (tagdock.localize.pnp, PnpSolver._shared_map_error)
+        shared = isinstance(tag_map.extra.get("live_map"), dict)
+        result = self._pnp.solve(observations, rejected, prior, priors, shared)
         if missing is not None and result.priors is None:
             result = replace(result, priors=PriorsReport(reason=missing))
         self._learn(result, priors)

@@ -77,6 +77,7 @@ class Problem:
     points_map: np.ndarray  # (4n, 3)
     pixels: np.ndarray  # (4n, 2)
     sigmas: np.ndarray  # (n,) corner noise per tag, px
+    shared_map_error: bool = False  # the map tags' errors are taken as one (a live map)
 
     @property
     def ids(self) -> list[int]:
@@ -96,10 +97,13 @@ class PnpSolver:
         rejected: dict[int, str],
         prior: np.ndarray | None,
         priors: FramePriors | None = None,
+        shared_map_error: bool = False,
     ) -> LocalizationResult:
         """The fix of one frame's observations, or a dropout. ``prior`` (a
         ``map_T_camera``, only its rotation is used) picks between ambiguous twins;
-        ``priors`` are the autopilot's attitude and depth for this frame."""
+        ``priors`` are the autopilot's attitude and depth for this frame;
+        ``shared_map_error``: the map tags' covariances are one shared error (a live
+        map), not independent ones."""
         if not observations:
             return dropout(Method.PNP, Reason.TOO_FEW_TAGS, rejected)
         problem = Problem(
@@ -108,6 +112,7 @@ class PnpSolver:
             np.concatenate([o.corners_map for o in observations]),
             np.concatenate([o.corners_px for o in observations]),
             tag_sigmas(observations, self.config),
+            shared_map_error,
         )
         candidates = [twin for o in observations for twin in o.twins]
         scores = self.score_candidates(candidates, problem.points_map, problem.pixels)
@@ -486,6 +491,9 @@ class PnpSolver:
         if solved is None:
             return dropout(Method.PNP, Reason.AMBIGUOUS, rejected, report)
         covariance, inflation, shared_v = solved
+        common = self._shared_map_error(problem, T, inliers, priors, state[1], inflation)
+        if common is not None:
+            covariance = covariance + common
         rotation_sd = math.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3])[-1]), 0.0))
         if multipliers(cfg.integrity_risk)[1] * rotation_sd > math.radians(
             cfg.max_rotation_uncertainty_deg
@@ -501,6 +509,7 @@ class PnpSolver:
             J[corner:],
             inflation,
             shared_v,
+            common,
             cfg.integrity_risk,
             cfg.tag_fault_probability,
         )
@@ -533,6 +542,46 @@ class PnpSolver:
             protection_level=level,
             priors=report,
         )
+
+    def _shared_map_error(
+        self,
+        problem: Problem,
+        T: np.ndarray,
+        inliers: np.ndarray,
+        priors: FramePriors | None,
+        J: np.ndarray,
+        inflation: float,
+    ) -> np.ndarray | None:
+        """With ``problem.shared_map_error`` (a live map), the map's share of the fix
+        covariance as if the k tags' errors were one shared error, to add to the fix:
+        ``(k - 1)`` times the share the whitening gives when they are independent
+        (their marginal covariances averaging out over the tags). A young live map's
+        tag errors are shared (its anchor's, carried to every tag it placed): on a
+        cold start in the dock scene 3.6-21 % of fixes were beyond three sigmas
+        without it, none with it. A batch map's are not taken as shared (its fixes
+        already claim twice their error, and would claim four times). None without
+        map covariances or with one tag."""
+        kept = [o for o, keep in zip(problem.observations, inliers, strict=True) if keep]
+        if not problem.shared_map_error or len(kept) < 2:
+            return None
+        if all(o.tag_covariance is None for o in kept):
+            return None
+        mask = np.repeat(inliers, 4)
+        plain = [replace(o, tag_covariance=None) for o in kept]
+        whiten = whiteners(plain, T, self.reprojection, self.config)
+        extra = None if priors is None or priors.dof == 0 else priors.rows
+        rows = corner_rows(
+            self.reprojection, problem.points_map[mask], problem.pixels[mask], whiten, extra
+        )(T)
+        if rows is None:
+            return None
+        H_map, H_plain = J.T @ J, rows[1].T @ rows[1]
+        if np.linalg.cond(H_map) > 1e14 or np.linalg.cond(H_plain) > 1e14:
+            return None
+        share = np.linalg.inv(H_map) - np.linalg.inv(H_plain)
+        values, vectors = np.linalg.eigh(0.5 * (share + share.T))
+        share = (vectors * np.maximum(values, 0.0)) @ vectors.T
+        return (len(kept) - 1) * inflation * share
 
     def _height_without_depth(
         self,

@@ -115,3 +115,42 @@ def test_position_covariance_in_the_map_frame():
     R = result.map_T_camera[:3, :3]
     assert np.allclose(result.position_covariance_map, R @ result.covariance[3:, 3:] @ R.T)
     assert np.all(np.linalg.eigvalsh(result.covariance) > 0)
+
+
+def test_a_live_maps_shared_tag_error_is_in_its_fixes_covariance():
+    """A young live map's tags carry one shared error (the anchor's, through every
+    tag it placed): the whole constellation off by one random rigid motion, each tag's
+    covariance its marginal of that motion. Taken as independent, the tags' errors
+    average out and the fix claims a fraction of its error; a live map's fix takes
+    them as one, and its covariance covers the error."""
+    from dataclasses import replace
+
+    from tagdock.geometry import adjoint, invert, se3_exp
+
+    truth = corner_map()
+    sigma = np.diag([np.radians(0.5)] * 3 + [0.005] * 3) ** 2  # the shared motion's
+    young = {
+        j: replace(
+            t, covariance=adjoint(invert(t.map_T_tag)) @ sigma @ adjoint(invert(t.map_T_tag)).T
+        )
+        for j, t in truth.tags.items()
+    }
+    rng = np.random.default_rng(8)
+    localizer = Localizer(PINHOLE, LocalizerConfig(sigma_px=0.2))
+    inside = {"live": [], "independent": []}
+    for trial in range(60):
+        motion = se3_exp(rng.multivariate_normal(np.zeros(6), sigma))
+        off = {j: replace(t, map_T_tag=motion @ t.map_T_tag) for j, t in young.items()}
+        map_T_camera = POSES[trial % len(POSES)]
+        tags = detections(PINHOLE, truth, map_T_camera, 0.2, rng)
+        for name, extra in (("live", {"live_map": {"start": "none"}}), ("independent", {})):
+            tag_map = replace(truth.with_tags(off), extra=extra)
+            result = localizer.localize(tags, tag_map)
+            assert result.ok, result.reason
+            R = result.map_T_camera[:3, :3]
+            error = result.map_T_camera[:3, 3] - map_T_camera[:3, 3]
+            cov = R @ result.covariance[3:, 3:] @ R.T
+            inside[name].append(float(error @ np.linalg.solve(cov, error)) < 14.16)  # 3 sigma
+    # measured: 100 % and 53 %
+    assert np.mean(inside["live"]) >= 0.95
+    assert np.mean(inside["independent"]) < 0.8
