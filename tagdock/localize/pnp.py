@@ -491,7 +491,7 @@ class PnpSolver:
         if solved is None:
             return dropout(Method.PNP, Reason.AMBIGUOUS, rejected, report)
         covariance, inflation, shared_v = solved
-        common = self._shared_map_error(problem, T, inliers, priors, state[1], inflation)
+        common = self._shared_map_error(problem, inliers, whiten, state[1], inflation)
         if common is not None:
             covariance = covariance + common
         rotation_sd = math.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3])[-1]), 0.0))
@@ -546,9 +546,8 @@ class PnpSolver:
     def _shared_map_error(
         self,
         problem: Problem,
-        T: np.ndarray,
         inliers: np.ndarray,
-        priors: FramePriors | None,
+        whiten: np.ndarray,
         J: np.ndarray,
         inflation: float,
     ) -> np.ndarray | None:
@@ -566,16 +565,13 @@ class PnpSolver:
             return None
         if all(o.tag_covariance is None for o in kept):
             return None
-        mask = np.repeat(inliers, 4)
-        plain = [replace(o, tag_covariance=None) for o in kept]
-        whiten = whiteners(plain, T, self.reprojection, self.config)
-        extra = None if priors is None or priors.dof == 0 else priors.rows
-        rows = corner_rows(
-            self.reprojection, problem.points_map[mask], problem.pixels[mask], whiten, extra
-        )(T)
-        if rows is None:
-            return None
-        H_map, H_plain = J.T @ J, rows[1].T @ rows[1]
+        # the corner rows without the map's covariance: each tag's block unwhitened by
+        # its factor (whiten's inverse) and whitened by its corner sigma alone
+        corner = 8 * len(kept)
+        blocks = np.linalg.inv(whiten) @ J[:corner].reshape(-1, 8, 6)
+        plain = blocks / problem.sigmas[inliers][:, None, None]
+        J_plain = np.vstack([plain.reshape(corner, 6), J[corner:]])
+        H_map, H_plain = J.T @ J, J_plain.T @ J_plain
         if np.linalg.cond(H_map) > 1e14 or np.linalg.cond(H_plain) > 1e14:
             return None
         share = np.linalg.inv(H_map) - np.linalg.inv(H_plain)
