@@ -196,9 +196,16 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    """The cross-product matrix of a 3-vector."""
-    x, y, z = np.asarray(v, dtype=float).reshape(3)
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """The cross-product matrix of a 3-vector (3, 3), or of each of (..., 3) vectors
+    (..., 3, 3)."""
+    v = np.asarray(v, dtype=float)
+    if v.shape[-1:] != (3,):
+        v = v.reshape(3)  # a column (3, 1)
+    out = np.zeros((*v.shape, 3))
+    x, y, z = v[..., 0], v[..., 1], v[..., 2]
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -z, y, -x
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = z, -y, x
+    return out
 
 
 def adjoint(a_T_b: np.ndarray) -> np.ndarray:

@@ -38,6 +38,7 @@ import math
 
 import numpy as np
 
+from tagdock.geometry import skew
 from tagdock.localize.config import LocalizerConfig
 from tagdock.localize.observations import Observation
 from tagdock.localize.projection import Reprojection
@@ -123,17 +124,7 @@ def whiteners(
             corners_tag = (corners_map[front] - centres[:, None]) @ map_R_tag  # (m, 4, 3)
             # d px / d (tag rotation, translation): d_px R_cm R_mt [-[c]x, I] per corner
             B = d_px.reshape(-1, 4, 2, 3) @ map_T_camera[:3, :3].T @ map_R_tag[:, None]
-            x, y, z = np.moveaxis(corners_tag, -1, 0)
-            zero = np.zeros_like(x)
-            cross = np.stack(
-                [
-                    np.stack([zero, -z, y], -1),
-                    np.stack([z, zero, -x], -1),
-                    np.stack([-y, x, zero], -1),
-                ],
-                axis=-2,
-            )  # (m, 4, 3, 3): [c]x
-            J = np.concatenate([-(B @ cross), B], axis=-1).reshape(-1, 8, 6)
+            J = np.concatenate([-(B @ skew(corners_tag)), B], axis=-1).reshape(-1, 8, 6)
             tag_cov = np.stack([observations[k].tag_covariance for k in index])
             covariance[index] += J @ tag_cov @ np.swapaxes(J, 1, 2)
     return np.linalg.inv(np.linalg.cholesky(covariance))

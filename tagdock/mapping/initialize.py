@@ -16,7 +16,7 @@ import numpy as np
 
 from tagdock.camera import CameraModel
 from tagdock.detect import TagDetection
-from tagdock.geometry import invert, rvec_tvec_to_transform, transform_to_rvec_tvec
+from tagdock.geometry import invert, rvec_tvec_to_transform, skew, transform_to_rvec_tvec
 from tagdock.mapping.config import MappingConfig
 from tagdock.mapping.keyframes import Keyframe
 from tagdock.mapping.measurements import Poses
@@ -45,11 +45,8 @@ def pinning_sigma(camera: CameraModel, detection: TagDetection) -> float:
     R, t = detection.camera_T_tag[:3, :3], detection.camera_T_tag[:3, 3]
     points = tag_object_points(detection.size) @ R.T + t  # (4, 3) in the camera frame
     _, d_point = camera.project_with_jacobian(points)  # (4, 2, 3)
-    skew = np.zeros((4, 3, 3))
-    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -points[:, 2], points[:, 1], -points[:, 0]
-    skew -= np.swapaxes(skew, 1, 2)
     # d(point)/d(xi) for camera_T_tag <- Exp(xi) camera_T_tag, xi = (rotation, translation)
-    d_xi = np.concatenate([-skew, np.broadcast_to(np.eye(3), (4, 3, 3))], axis=2)
+    d_xi = np.concatenate([-skew(points), np.broadcast_to(np.eye(3), (4, 3, 3))], axis=2)
     J = np.einsum("nij,njk->nik", d_point, d_xi).reshape(8, 6)
     sigma = detection.corner_sigma_px or 1.0
     H = J.T @ J / sigma**2
