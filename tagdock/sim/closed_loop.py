@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -392,6 +392,27 @@ class _TruthRun:
         )
 
 
+def run_frames(
+    loop: ClosedLoop,
+    agent: TruthAgent,
+    fps: float,
+    timeout_s: float,
+    frame: Callable[[float], bool],
+) -> None:
+    """Step the loop, the agent's MAVLink both ways, and ``frame`` at ``fps`` of
+    simulated time until it returns False or ``timeout_s`` of it has passed."""
+    period = 1.0 / fps
+    next_frame = period
+    while loop.time < timeout_s:
+        loop.step()
+        agent.deliver()
+        agent.listen()
+        if loop.time + 1e-9 >= next_frame:
+            next_frame += period
+            if not frame(loop.time):
+                break
+
+
 def run_truth_docking(
     run: DockingRun | None = None, dock: Dock | None = None, agent: type[TruthAgent] = TruthAgent
 ) -> DockingResult:
@@ -400,15 +421,5 @@ def run_truth_docking(
     gives the fixes (:class:`TruthAgent`: the true pose with noise)."""
     run = run or DockingRun()
     truth_run = _TruthRun(run, dock or scene_dock(run.world.scene), agent)
-    loop, agent = truth_run.loop, truth_run.agent
-    period = 1.0 / run.world.fps
-    next_frame = period
-    while loop.time < run.timeout_s:
-        loop.step()
-        agent.deliver()
-        agent.listen()
-        if loop.time + 1e-9 >= next_frame:
-            next_frame += period
-            if not truth_run.frame(loop.time):
-                break
+    run_frames(truth_run.loop, truth_run.agent, run.world.fps, run.timeout_s, truth_run.frame)
     return truth_run.result()

@@ -46,6 +46,7 @@ from tagdock.sim.closed_loop import (
     ClosedLoopConfig,
     DockingRun,
     TruthAgent,
+    run_frames,
 )
 from tagdock.sim.visibility import visibility_options
 from tagdock.survey import SurveyConfig
@@ -312,15 +313,5 @@ def run_survey(run: SurveyRun | None = None) -> SurveyResult:
     remap leaves nothing to look at, after ``run.max_rounds``, in ``hold`` or at
     ``run.timeout_s``."""
     survey = _SurveyRun(run or SurveyRun())
-    loop, agent = survey.loop, survey.agent
-    period = 1.0 / survey.run.world.fps
-    next_frame = period
-    while loop.time < survey.run.timeout_s:
-        loop.step()
-        agent.deliver()
-        agent.listen()
-        if loop.time + 1e-9 >= next_frame:
-            next_frame += period
-            if not survey.frame(loop.time):
-                break
+    run_frames(survey.loop, survey.agent, survey.run.world.fps, survey.run.timeout_s, survey.frame)
     return survey.result()
