@@ -24,7 +24,7 @@ import numpy as np
 
 from tagdock.camera import CameraModel, parse_camera
 from tagdock.detect import Detector, DetectorConfig, TagDetection, TagSpec
-from tagdock.detect.pose import gate, measure_tag
+from tagdock.detect.pose import gate, mean_side_px, measure_tag
 from tagdock.errors import CameraError, DatasetError, MapError, MessageError
 from tagdock.geometry import pose_to_transform, transform_to_pose
 from tagdock.messages.base import parse_json, validate
@@ -111,8 +111,8 @@ def remeasure(
     K, dist = camera.K, camera.dist
     for tag in msg.tags:
         corners = np.array(tag.corners, dtype=float)
-        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
         obj = tag_object_points(tag.size)
+        side = mean_side_px(corners)
         detection = measure_tag(tag.id, corners, tag.size, obj, side, K, dist, camera.model)
         if detection is not None:
             detection = replace(detection, **_recorded_quality(tag))

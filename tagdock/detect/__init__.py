@@ -42,7 +42,7 @@ from tagdock.detect.detector import Detector, FrameDetections
 from tagdock.detect.edges import refine_edges, refine_subpix
 from tagdock.detect.image import to_grey
 from tagdock.detect.lens import LensTable
-from tagdock.detect.pose import TagDetection, tag_pose_ippe
+from tagdock.detect.pose import TagDetection, mean_side_px, tag_pose_ippe
 from tagdock.detect.quads import offset_quads
 
 __all__ = [
@@ -58,6 +58,7 @@ __all__ = [
     "TagSpec",
     "codebook",
     "decode_quads",
+    "mean_side_px",
     "offset_quads",
     "refine_edges",
     "refine_subpix",

@@ -100,6 +100,12 @@ def ippe_square(
     )
 
 
+def mean_side_px(corners: np.ndarray) -> float:
+    """A tag's mean side length in pixels from its four corners (4, 2)."""
+    corners = np.asarray(corners, dtype=float)
+    return float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+
+
 def measure_tag(
     tag_id: int,
     corners: np.ndarray,

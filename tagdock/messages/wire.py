@@ -101,14 +101,15 @@ class TagObservation(Message):
 
     def to_detection(self) -> TagDetection:
         """The core value back; a missing twin falls back to the chosen pose."""
-        from tagdock.detect import TagDetection  # detect needs tagmap, which needs this package
+        from tagdock.detect import (  # detect needs tagmap, which needs this package
+            TagDetection,
+            mean_side_px,
+        )
 
         chosen = self.camera_T_tag.matrix()
         alt = self.camera_T_tag_alt.matrix() if self.camera_T_tag_alt else chosen
         corners = np.array(self.corners, dtype=float)
-        side = self.side_px
-        if side is None:
-            side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
+        side = mean_side_px(corners) if self.side_px is None else self.side_px
         return TagDetection(
             id=self.id,
             corners=corners,

@@ -9,7 +9,7 @@ import math
 import numpy as np
 
 from tagdock.camera import CameraModel
-from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.detect import TagDetection, mean_side_px, tag_pose_ippe
 from tagdock.geometry import invert, make_transform, rotation_error, transform_points
 from tagdock.tagmap import Tag, TagMap
 
@@ -86,8 +86,7 @@ def detections(
         px = px + rng.normal(0.0, sigma_px, px.shape)
         size = size_of(tag_id) if size_of else tag.size
         best, alt, err, err_alt = tag_pose_ippe(px, size, camera)
-        side = float(np.mean(np.linalg.norm(px - np.roll(px, 1, axis=0), axis=1)))
-        out.append(TagDetection(tag_id, px, size, best, alt, err, err_alt, side))
+        out.append(TagDetection(tag_id, px, size, best, alt, err, err_alt, mean_side_px(px)))
     return out
 
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 
 from tagdock.camera import CameraModel
-from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.detect import TagDetection, mean_side_px, tag_pose_ippe
 from tagdock.geometry import invert, make_transform
 from tagdock.mapping.vehicle import VehicleSamples
 from tagdock.tagmap import Tag, TagMap
@@ -104,8 +104,9 @@ def detect_synthetic(
             continue
         corners = px + rng.normal(0.0, noise_px, px.shape)
         best, alt, err, err_alt = tag_pose_ippe(corners, tag.size, camera)
-        side = float(np.mean(np.linalg.norm(corners - np.roll(corners, 1, axis=0), axis=1)))
-        out.append(TagDetection(tag.id, corners, tag.size, best, alt, err, err_alt, side))
+        out.append(
+            TagDetection(tag.id, corners, tag.size, best, alt, err, err_alt, mean_side_px(corners))
+        )
     return out
 
 

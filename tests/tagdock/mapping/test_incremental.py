@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from tagdock.camera import CameraModel, parse_camera
-from tagdock.detect import TagDetection, tag_pose_ippe
+from tagdock.detect import TagDetection, mean_side_px, tag_pose_ippe
 from tagdock.evaluate import map_error
 from tagdock.geometry import make_transform
 from tagdock.mapping import incremental
@@ -95,8 +95,7 @@ def recorded_pass(data_dir: Path) -> tuple[CameraModel, TagMap, list]:
         for tag_id, size, corners, sigma in tags:
             c = np.reshape(corners, (4, 2))
             best, alt, err, err_alt = tag_pose_ippe(c, size, camera)
-            side = float(np.mean(np.linalg.norm(c - np.roll(c, 1, axis=0), axis=1)))
-            detection = TagDetection(tag_id, c, size, best, alt, err, err_alt, side)
+            detection = TagDetection(tag_id, c, size, best, alt, err, err_alt, mean_side_px(c))
             detections.append(replace(detection, corner_sigma_px=sigma or None))
         frames.append((stamp, detections))
     return camera, parse_map(doc["map_gt"]), frames
