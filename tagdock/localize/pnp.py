@@ -491,7 +491,7 @@ class PnpSolver:
         if solved is None:
             return dropout(Method.PNP, Reason.AMBIGUOUS, rejected, report)
         covariance, inflation, shared_v = solved
-        common = self._shared_map_error(problem, inliers, whiten, state[1], inflation)
+        common = self._shared_map_error(problem, kept, inliers, whiten, state[1], inflation)
         if common is not None:
             covariance = covariance + common
         rotation_sd = math.sqrt(max(float(np.linalg.eigvalsh(covariance[:3, :3])[-1]), 0.0))
@@ -546,6 +546,7 @@ class PnpSolver:
     def _shared_map_error(
         self,
         problem: Problem,
+        kept: list[Observation],
         inliers: np.ndarray,
         whiten: np.ndarray,
         J: np.ndarray,
@@ -559,8 +560,8 @@ class PnpSolver:
         cold start in the dock scene 3.6-21 % of fixes were beyond three sigmas
         without it, none with it. A batch map's are not taken as shared (its fixes
         already claim twice their error, and would claim four times). None without
-        map covariances or with one tag."""
-        kept = [o for o, keep in zip(problem.observations, inliers, strict=True) if keep]
+        map covariances or with one tag. ``kept``: the inlier tags' observations,
+        ``whiten`` their whiteners, ``J`` the fix's whitened Jacobian."""
         if not problem.shared_map_error or len(kept) < 2:
             return None
         if all(o.tag_covariance is None for o in kept):
