@@ -15,6 +15,7 @@ Usage::
 
     python bench/livemap.py                       # seeds 1-4 of tank_corner
     python bench/livemap.py --seeds 1-8 --scene dock
+    python bench/livemap.py --visibility murky
 """
 
 from __future__ import annotations
@@ -50,10 +51,12 @@ def seeds(text: str) -> list[int]:
     return out
 
 
-def run_seed(scene: str, seed: int, frames: int, work: Path) -> dict:
-    ds_path = work / f"{scene}-{seed}"
-    write_dataset(ds_path, scene, frames, seed, width=640, height=480, progress=False)
-    state, record = work / f"state-{seed}", work / f"run-{seed}.mcap"
+def run_seed(scene: str, seed: int, frames: int, visibility: str, work: Path) -> dict:
+    ds_path = work / f"{scene}-{visibility}-{seed}"
+    write_dataset(
+        ds_path, scene, frames, seed, width=640, height=480, progress=False, visibility=visibility
+    )
+    state, record = work / f"state-{visibility}-{seed}", work / f"run-{visibility}-{seed}.mcap"
     cli = "import sys; from tagdock.cli import main; sys.exit(main())"
     cmd = [sys.executable, "-c", cli, "agent", "--source", str(ds_path), "--realtime"]
     cmd += ["--live-map", "--state-dir", str(state), "--record", str(record)]
@@ -111,13 +114,21 @@ def main() -> None:
     p.add_argument("--scene", default="tank_corner", help="simulated scene (default tank_corner)")
     p.add_argument("--seeds", type=seeds, default=seeds("1-4"), help="e.g. 1-8 or 1,3,7")
     p.add_argument("--frames", type=int, default=200, help="frames in the pass (default 200)")
+    p.add_argument(
+        "--visibility",
+        default="clear",
+        help="the water: clear, shallow, moderate, murky, very_murky or dim (default clear)",
+    )
     args = p.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as work:
         for n, seed in enumerate(args.seeds, 1):
             print(f"[{n}/{len(args.seeds)}] seed {seed} ...", file=sys.stderr, flush=True)
-            rows.append(run_seed(args.scene, seed, args.frames, Path(work)))
-    print(f"\nlive map from a cold start: {args.scene}, {args.frames} frames, 640x480, 10 fps\n")
+            rows.append(run_seed(args.scene, seed, args.frames, args.visibility, Path(work)))
+    print(
+        f"\nlive map from a cold start: {args.scene}, {args.visibility} water, "
+        f"{args.frames} frames, 640x480, 10 fps\n"
+    )
     print("| " + " | ".join(title for _, title in COLUMNS) + " |")
     print("|" + "---|" * len(COLUMNS))
     for row in rows:
